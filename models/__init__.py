@@ -1,0 +1,1 @@
+"""Shared specs (features, labels, skeleton; numpy only) and the networks (torch, in their own modules)."""

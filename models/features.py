@@ -1,0 +1,175 @@
+"""Causal log-mel features: the audio contract shared by training and the engine.
+
+Every constant of the audio path lives in this block (DESIGN.md §3):
+
+=================  ===========  =============================================
+constant           value        meaning
+=================  ===========  =============================================
+``SAMPLE_RATE``    24 000 Hz    model rate, mono
+``N_FFT``          1 024        analysis window, samples (42.7 ms)
+``N_MELS``         128          mel bins (librosa's Slaney filterbank)
+``FMIN``/``FMAX``  30/12 000 Hz mel band edges
+``LOG_FLOOR``      1e-6         added to mel power before ``log``
+``FPS``            60 (or 30)   frames per second; hop = SAMPLE_RATE / fps
+=================  ===========  =============================================
+
+Causal framing: frame ``t`` is computed from the ``n_fft`` samples that end at
+sample ``(t + 1) * hop`` (zeros before the stream starts). A file of ``N``
+samples therefore has ``N // hop`` complete frames, and frame ``t`` is ready the
+instant sample ``(t + 1) * hop`` arrives. :func:`frame_times` gives that instant.
+
+:func:`logmel` (whole signal) and :class:`StreamingLogMel` (chunks of any size)
+share one per-frame kernel, so streaming equals offline to float rounding.
+numpy and librosa only: the engine imports this without torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+
+import numpy as np
+
+SAMPLE_RATE = 24_000
+N_FFT = 1024
+N_MELS = 128
+FMIN = 30.0
+FMAX = 12_000.0
+LOG_FLOOR = 1e-6
+FPS = 60
+SUPPORTED_FPS = (60, 30)
+BLOCK_FRAMES = 2048  # frames per kernel call in logmel(): bounds memory on long files
+
+
+class FeatureError(ValueError):
+    """Audio or settings that the feature contract does not accept."""
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Settings of the log-mel front end; stored in every model file."""
+
+    sample_rate: int = SAMPLE_RATE
+    fps: int = FPS
+    n_fft: int = N_FFT
+    n_mels: int = N_MELS
+    fmin: float = FMIN
+    fmax: float = FMAX
+    log_floor: float = LOG_FLOOR
+
+    def __post_init__(self) -> None:
+        if self.fps <= 0 or self.sample_rate % self.fps:
+            raise FeatureError(
+                f"fps must divide the sample rate {self.sample_rate} Hz exactly "
+                f"(e.g. {SUPPORTED_FPS}), got {self.fps}"
+            )
+        if self.n_fft < self.hop:
+            raise FeatureError(f"n_fft ({self.n_fft}) must be at least the hop ({self.hop})")
+        if not 0 <= self.fmin < self.fmax <= self.sample_rate / 2:
+            raise FeatureError(f"need 0 <= fmin < fmax <= Nyquist, got {self.fmin}, {self.fmax}")
+
+    @property
+    def hop(self) -> int:
+        """Samples between frames (400 at 60 fps, 800 at 30 fps)."""
+        return self.sample_rate // self.fps
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FeatureConfig:
+        known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
+        return cls(**known)
+
+
+def frame_times(n_frames: int, fps: int = FPS) -> np.ndarray:
+    """Time in seconds of each frame's last sample: ``(t + 1) / fps``, shape (T,) float64."""
+    return (np.arange(n_frames, dtype=np.float64) + 1.0) / fps
+
+
+def n_frames_for(n_samples: int, cfg: FeatureConfig) -> int:
+    """Number of complete causal frames in ``n_samples`` samples."""
+    return n_samples // cfg.hop
+
+
+@lru_cache(maxsize=8)
+def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    import librosa  # deferred: the import costs ~1 s and only this needs it
+
+    window = np.hanning(cfg.n_fft + 1)[:-1]  # periodic Hann, as librosa/scipy 'hann'
+    fb = librosa.filters.mel(
+        sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels, fmin=cfg.fmin, fmax=cfg.fmax
+    ).astype(np.float64)
+    return window, fb
+
+
+def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel."""
+    window, fb = _analysis(cfg)
+    spec = np.fft.rfft(windows * window, axis=-1)
+    power = spec.real**2 + spec.imag**2  # (F, n_fft//2 + 1)
+    mel = power @ fb.T  # (F, n_mels)
+    return np.log(mel + cfg.log_floor).astype(np.float32)
+
+
+def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
+    """Validate a mono signal and return it as float64 (N,).
+
+    Raises :class:`FeatureError` for anything but a finite 1-D float signal.
+    """
+    a = np.asarray(audio)
+    if a.ndim != 1:
+        raise FeatureError(f"{what}: expected mono audio of shape (N,), got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating):
+        raise FeatureError(f"{what}: expected float samples in [-1, 1], got dtype {a.dtype}")
+    a = a.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(a)):
+        raise FeatureError(f"{what}: contains NaN or infinite samples")
+    return a
+
+
+def logmel(audio: np.ndarray, cfg: FeatureConfig | None = None) -> np.ndarray:
+    """Causal log-mel of a whole mono signal at ``cfg.sample_rate``.
+
+    audio: (N,) float, model rate. Returns (N // hop, n_mels) float32.
+    """
+    cfg = cfg or FeatureConfig()
+    a = check_audio(audio)
+    n = n_frames_for(len(a), cfg)
+    out = np.empty((n, cfg.n_mels), dtype=np.float32)
+    padded = np.concatenate([np.zeros(cfg.n_fft - cfg.hop), a[: n * cfg.hop]])
+    views = np.lib.stride_tricks.sliding_window_view(padded, cfg.n_fft)[:: cfg.hop]
+    for s in range(0, n, BLOCK_FRAMES):
+        out[s : s + BLOCK_FRAMES] = _kernel(views[s : s + BLOCK_FRAMES], cfg)
+    return out
+
+
+class StreamingLogMel:
+    """The same features as :func:`logmel`, fed chunk by chunk.
+
+    ``push(chunk)`` takes (n,) float samples at the model rate (any n, also 0)
+    and returns the (k, n_mels) float32 frames completed by them. ``reset()``
+    starts a new stream (zeros before the first sample).
+    """
+
+    def __init__(self, cfg: FeatureConfig | None = None) -> None:
+        self.cfg = cfg or FeatureConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self._buf = np.zeros(self.cfg.n_fft - self.cfg.hop)
+        self.frames_out = 0
+
+    def push(self, chunk: np.ndarray) -> np.ndarray:
+        c = check_audio(chunk, "chunk")
+        buf = np.concatenate([self._buf, c])
+        hop, n_fft = self.cfg.hop, self.cfg.n_fft
+        k = (len(buf) - (n_fft - hop)) // hop
+        if k <= 0:
+            self._buf = buf
+            return np.empty((0, self.cfg.n_mels), dtype=np.float32)
+        views = np.lib.stride_tricks.sliding_window_view(buf[: (k - 1) * hop + n_fft], n_fft)[::hop]
+        frames = _kernel(views, self.cfg)
+        self._buf = buf[k * hop :]
+        self.frames_out += k
+        return frames

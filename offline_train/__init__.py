@@ -1,0 +1,1 @@
+"""Training data (readers, planner, renderers, procedural violinist), training, evaluation."""
