@@ -34,6 +34,7 @@ class Note:
     bow: int | None = None  # L.UP / L.DOWN; None: the planner decides
     pizz: bool = False
     harmonic: int = 0  # 0 none, 1 natural, 2 artificial
+    slurred: bool = False  # played in the same bow as the previous note (a slur/legato marking)
     where: str = ""  # "file.csv row 12", for messages
 
     @property
@@ -79,6 +80,9 @@ class PlayedNote:
     pizz: bool = False
     harmonic: int = 0
     chord: int = 0  # notes of one double stop share a chord id (> 0)
+    vibrato_rate: float = 0.0  # Hz (5-7 on long notes, 0 = none); audio and motion both follow it
+    vibrato_depth: float = 0.0  # semitones, peak deviation (0.1-0.5)
+    vibrato_onset: float = 0.15  # s after start before vibrato begins
 
     @property
     def duration(self) -> float:
