@@ -100,4 +100,4 @@ def to_authors_onehot(labels: np.ndarray) -> np.ndarray:
 
 def names(labels_row: np.ndarray) -> dict[str, str]:
     """One frame's codes → class names, e.g. {"bow": "down", "string": "A", ...}."""
-    return {h: CLASSES[h][int(c)] for h, c in zip(HEADS, labels_row)}
+    return {h: CLASSES[h][int(c)] for h, c in zip(HEADS, labels_row, strict=False)}

@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from models.features import (
+    FeatureConfig,
+    FeatureError,
+    StreamingLogMel,
+    frame_times,
+    logmel,
+)
+
+
+@pytest.fixture
+def violin_like():
+    rng = np.random.default_rng(0)
+    sr = 24_000
+    t = np.arange(int(2.3 * sr)) / sr
+    f0 = 440 * 2 ** (0.2 * np.sin(2 * np.pi * 5.5 * t) / 12)
+    phase = 2 * np.pi * np.cumsum(f0) / sr
+    x = sum(np.sin(k * phase) / k for k in range(1, 12)) * 0.2
+    x = x * (t > 0.3) + 0.01 * rng.standard_normal(len(t))
+    return x.astype(np.float32)
+
+
+@pytest.mark.parametrize("fps", [60, 30])
+def test_random_chunks_equal_whole_file(violin_like, fps):
+    cfg = FeatureConfig(fps=fps)
+    whole = logmel(violin_like, cfg)
+    assert whole.shape == (len(violin_like) // cfg.hop, 128)
+    assert whole.dtype == np.float32
+    rng = np.random.default_rng(fps)
+    for _trial in range(3):
+        s = StreamingLogMel(cfg)
+        out, i = [], 0
+        while i < len(violin_like):
+            n = int(rng.choice([0, 1, 7, 64, 399, 400, 401, 1024, 3000]))
+            out.append(s.push(violin_like[i : i + n]))
+            i += n
+        streamed = np.concatenate(out)
+        assert streamed.shape == whole.shape
+        assert np.max(np.abs(streamed - whole)) <= 1e-5
+        assert s.frames_out == len(whole)
+
+
+def test_reset_starts_a_new_stream(violin_like):
+    s = StreamingLogMel()
+    first = s.push(violin_like[:24_000])
+    s.push(violin_like[24_000:30_000])
+    s.reset()
+    again = s.push(violin_like[:24_000])
+    np.testing.assert_array_equal(first, again)
+    # without reset, the carried context changes the first frames
+    s2 = StreamingLogMel()
+    s2.push(violin_like[24_000:30_000])
+    not_reset = s2.push(violin_like[:24_000])
+    assert np.max(np.abs(not_reset[:2] - first[:2])) > 1e-3
+
+
+def test_causal_future_does_not_change_past(violin_like):
+    cfg = FeatureConfig()
+    a = logmel(violin_like, cfg)
+    changed = violin_like.copy()
+    cut = 40 * cfg.hop
+    changed[cut:] = 0.5 * np.sign(np.sin(np.arange(len(changed) - cut)))
+    b = logmel(changed, cfg)
+    np.testing.assert_array_equal(a[:40], b[:40])  # frames 0..39 end at or before sample `cut`
+    assert np.max(np.abs(a[40] - b[40])) > 1e-2
+
+
+def test_frame_times_are_last_sample_instants():
+    np.testing.assert_allclose(frame_times(3, 60), [1 / 60, 2 / 60, 3 / 60])
+    assert FeatureConfig(fps=30).hop == 800 and FeatureConfig().hop == 400
+
+
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        (np.zeros((100, 2), np.float32), "mono"),
+        (np.zeros(100, np.int16), "float"),
+        (np.array([0.0, np.nan], np.float32), "NaN"),
+    ],
+)
+def test_bad_audio_is_refused(bad, msg):
+    with pytest.raises(FeatureError, match=msg):
+        logmel(bad)
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(FeatureError, match="fps"):
+        FeatureConfig(fps=7)
+    with pytest.raises(FeatureError, match="n_fft"):
+        FeatureConfig(fps=10, n_fft=1024)
+
+
+def test_config_round_trip():
+    cfg = FeatureConfig(fps=30)
+    assert FeatureConfig.from_dict(cfg.to_dict()) == cfg
