@@ -157,7 +157,8 @@ class CRNN(nn.Module):
         )
         feat = cfg.conv_channels[-1] * cfg.n_mels // int(np.prod(cfg.freq_pools))
         self.lstm = nn.LSTM(feat, cfg.crnn_hidden, num_layers=cfg.crnn_layers, batch_first=True,
-                            bidirectional=cfg.bidirectional, dropout=cfg.dropout if cfg.crnn_layers > 1 else 0.0)
+                            bidirectional=cfg.bidirectional,
+                            dropout=cfg.dropout if cfg.crnn_layers > 1 else 0.0)
         self.drop = nn.Dropout(cfg.dropout)
         self.out_dim = cfg.crnn_hidden * (2 if cfg.bidirectional else 1)
 
