@@ -1,0 +1,162 @@
+"""Training windows from built datasets (``build_dataset`` .npz files) or the authors' layout.
+
+A split is loaded whole into memory (a few hundred MB for hours of 60 fps
+data) as a list of :class:`Take`; :func:`sample_windows` draws random
+fixed-length windows from it for a training step. Normalisation statistics
+come from the training split only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from models import labels as L
+from models import skeleton as S
+
+
+class DataError(ValueError):
+    """A dataset folder or file that does not match the layout."""
+
+
+@dataclass
+class Take:
+    name: str
+    mel: np.ndarray  # (T, 128) float32, raw log-mel
+    labels: np.ndarray  # (T, 4) int8
+    joints: np.ndarray  # (T, 75, 3) float32 m
+    fps: int
+    performer: str = ""
+    sound: str = ""
+    source: str = ""
+    notes: np.ndarray | None = None  # (M, 10) see build_dataset.NOTE_COLUMNS
+
+    def __len__(self) -> int:
+        return len(self.mel)
+
+
+REQUIRED = ("mel", "labels", "joints", "fps")
+
+
+def load_take(path: Path) -> Take:
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: not a readable .npz ({e})") from e
+    with z:
+        missing = [k for k in REQUIRED if k not in z.files]
+        if missing:
+            raise DataError(f"{path}: missing keys {missing}; expected a build_dataset file")
+        mel, lab, j = z["mel"], z["labels"], z["joints"]
+        if mel.ndim != 2 or lab.shape != (len(mel), 4) or j.shape != (len(mel), S.N_JOINTS, 3):
+            raise DataError(f"{path}: shapes mel {mel.shape}, labels {lab.shape}, joints {j.shape} disagree")
+        get = lambda k: str(z[k]) if k in z.files else ""  # noqa: E731
+        return Take(path.stem, mel.astype(np.float32), L.check_labels(lab), j.astype(np.float32),
+                    int(z["fps"]), get("performer"), get("sound"), get("source"),
+                    z["notes"] if "notes" in z.files else None)
+
+
+def load_split(root: Path, split: str, *, fps: int | None = None) -> list[Take]:
+    """All takes of OUT/<split>/ (a build_dataset folder) or an authors'-layout root."""
+    root = Path(root)
+    if (root / "aud").is_dir():
+        from .readers.authors import iter_authors
+
+        return [Take(it.name, it.mel, it.labels, it.joints, it.fps, source="authors")
+                for it in iter_authors(root, split)]
+    folder = root / split
+    files = sorted(folder.glob("*.npz"))
+    if not files:
+        raise DataError(f"no .npz files in {folder} (expected OUT/{{train,validation,test}}/ "
+                        "from offline_train.build_dataset, or the authors' layout with aud/)")
+    takes = [load_take(f) for f in files]
+    fpss = {t.fps for t in takes}
+    if len(fpss) != 1 or (fps is not None and fps not in fpss):
+        want = "" if fps is None else f" = {fps}"
+        raise DataError(f"{folder}: frame rates {sorted(fpss)} (expected one rate{want})")
+    return takes
+
+
+@dataclass
+class Stats:
+    """Normalisation: per-bin mel mean/std, the mean pose and a scalar joint scale."""
+
+    mel_mean: np.ndarray  # (128,) float32
+    mel_std: np.ndarray  # (128,) float32
+    mean_pose: np.ndarray  # (75, 3) float32 m
+    pose_scale: float  # m
+
+    @classmethod
+    def from_takes(cls, takes: list[Take]) -> Stats:
+        mel = np.concatenate([t.mel for t in takes])
+        joints = np.concatenate([t.joints for t in takes])
+        mean_pose = joints.mean(0)
+        return cls(mel.mean(0).astype(np.float32), (mel.std(0) + 1e-3).astype(np.float32),
+                   mean_pose.astype(np.float32), float(np.std(joints - mean_pose) + 1e-6))
+
+    def to_dict(self) -> dict:
+        return {"mel_mean": self.mel_mean.tolist(), "mel_std": self.mel_std.tolist(),
+                "mean_pose": self.mean_pose.tolist(), "pose_scale": self.pose_scale}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Stats:
+        return cls(np.asarray(d["mel_mean"], np.float32), np.asarray(d["mel_std"], np.float32),
+                   np.asarray(d["mean_pose"], np.float32), float(d["pose_scale"]))
+
+    def norm_mel(self, mel: np.ndarray) -> np.ndarray:
+        return ((mel - self.mel_mean) / self.mel_std).astype(np.float32)
+
+
+def sample_windows(takes: list[Take], n: int, window: int, rng: np.random.Generator):
+    """n random windows → mel (n, W, 128), labels (n, W, 4), joints (n, W, 75, 3).
+
+    Takes are drawn in proportion to their length; a take shorter than the
+    window is zero-padded at the end with "none" labels and its last pose.
+    """
+    lengths = np.array([len(t) for t in takes], dtype=np.float64)
+    pick = rng.choice(len(takes), size=n, p=lengths / lengths.sum())
+    mel = np.zeros((n, window, takes[0].mel.shape[1]), np.float32)
+    lab = np.tile(L.NONE_ROW, (n, window, 1))
+    jts = np.zeros((n, window, S.N_JOINTS, 3), np.float32)
+    for i, k in enumerate(pick):
+        t = takes[k]
+        s = int(rng.integers(0, max(1, len(t) - window + 1)))
+        e = min(len(t), s + window)
+        m = e - s
+        mel[i, :m], lab[i, :m], jts[i, :m] = t.mel[s:e], t.labels[s:e], t.joints[s:e]
+        jts[i, m:] = t.joints[e - 1]
+    return mel, lab, jts
+
+
+def corrupt_onehot(labels: np.ndarray, rng: np.random.Generator, *, p_segment: float = 0.15,
+                   max_shift: int = 3, p_frame: float = 0.03, smooth: float = 0.15) -> np.ndarray:
+    """Ground-truth codes (n, W, 4) → soft one-hots (n, W, 27) that look like estimated posteriors.
+
+    Corruptions: boundaries shifted by up to ``max_shift`` frames; random segments
+    relabelled with a wrong class (``p_segment`` per head and window); isolated
+    frame flips (``p_frame``); label smoothing with a random confidence.
+    """
+    n, W, _ = labels.shape
+    lab = labels.astype(np.int64).copy()
+    for i in range(n):
+        shift = int(rng.integers(-max_shift, max_shift + 1))
+        if shift:
+            lab[i] = np.roll(lab[i], shift, axis=0)
+        for h, head in enumerate(L.HEADS):
+            if rng.random() < p_segment:
+                a = int(rng.integers(0, W))
+                b = min(W, a + int(rng.integers(4, 40)))
+                lab[i, a:b, h] = rng.integers(0, L.N_CLASSES[head])
+            flips = rng.random(W) < p_frame
+            lab[i, flips, h] = rng.integers(0, L.N_CLASSES[head], flips.sum())
+    oh = L.to_onehot(lab.reshape(-1, 4)).reshape(n, W, L.ONEHOT_DIM)
+    conf = 1.0 - smooth * rng.random((n, W, 1)).astype(np.float32)
+    out = np.empty_like(oh)
+    o = 0
+    for head in L.HEADS:
+        c = L.N_CLASSES[head]
+        out[..., o : o + c] = oh[..., o : o + c] * conf + (1 - conf) / c
+        o += c
+    return out

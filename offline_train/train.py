@@ -1,0 +1,324 @@
+"""Train the bowing/fingering network and the motion network.
+
+    python -m offline_train.train --data DIR --out RUN [--stage bf|motion|both]
+        [--form causal|bidirectional] [--preset rt|paper] [--lookahead K]
+        [--steps N] [--batch-bf 8] [--batch-motion 32] [--window 128] [--lr 1e-3] [--seed S] [--resume]
+
+    torchrun --nproc_per_node=2 -m offline_train.train ...   # DDP: gloo on CPU, nccl on GPU
+
+DIR is a ``build_dataset`` output (train/ validation/ test/) or the authors'
+layout (aud/ …). RUN gets ``bf.pt`` and ``motion.pt`` (config, weights,
+optimiser, step, normalisation stats), ``log.csv``, ``log.json`` and
+``loss_curve.png``. The motion stage learns from ground-truth one-hots with
+realistic corruption and is validated on the bowing/fingering network's own
+posteriors when ``bf.pt`` exists in RUN.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from models import labels as L
+from models.networks import BowingFingeringNet, MotionNet, NetConfig, preset
+
+from .data import DataError, Stats, Take, corrupt_onehot, load_split, sample_windows
+
+# ---------------------------------------------------------------- defaults (the paper's, DESIGN.md §6)
+LR = 1e-3
+BATCH_BF = 8
+BATCH_MOTION = 32
+WINDOW = 128  # frames per training window
+DISPLACEMENT_WEIGHT = 0.3  # λ in L1(joints) + λ·L1(frame-to-frame displacement)
+STEPS = 3000
+VAL_EVERY = 250
+GRAD_CLIP = 5.0
+
+
+class TrainError(RuntimeError):
+    pass
+
+
+def setup_distributed() -> tuple[int, int, torch.device]:
+    """(rank, world size, device); initialises the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if cuda else "cpu")
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return rank, world, device
+
+
+def build_model(stage: str, cfg: NetConfig, stats: Stats, device) -> nn.Module:
+    if stage == "bf":
+        return BowingFingeringNet(cfg).to(device)
+    m = MotionNet(cfg)
+    m.set_pose_stats(stats.mean_pose, stats.pose_scale)
+    return m.to(device)
+
+
+def bf_loss(logits: dict[str, torch.Tensor], lab: torch.Tensor, k: int) -> torch.Tensor:
+    """Cross-entropy summed over heads; with look-ahead k the output at t answers for t - k."""
+    W = lab.shape[1] - k
+    loss = 0.0
+    for h, head in enumerate(L.HEADS):
+        lg = logits[head][:, k:]  # (B, W, C)
+        target = lab[:, :W, h].reshape(-1).long()
+        loss = loss + nn.functional.cross_entropy(lg.reshape(-1, lg.shape[-1]), target)
+    return loss
+
+
+def motion_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L1 on positions + λ · L1 on frame-to-frame displacement; (B, T, 75, 3) metres."""
+    l1 = (pred - target).abs().mean()
+    disp = ((pred[:, 1:] - pred[:, :-1]) - (target[:, 1:] - target[:, :-1])).abs().mean()
+    return l1 + DISPLACEMENT_WEIGHT * disp
+
+
+@torch.no_grad()
+def posteriors(bf: nn.Module, mel: np.ndarray, stats: Stats, device, k: int = 0) -> np.ndarray:
+    """Whole-take bowing/fingering posteriors (T, 27), aligned to the frames (look-ahead undone)."""
+    bf.eval()
+    x = torch.as_tensor(stats.norm_mel(mel))[None].to(device)
+    out = bf(x)
+    probs = torch.cat([torch.softmax(out[h][0], -1) for h in L.HEADS], -1).cpu().numpy()
+    if k:
+        probs = np.concatenate([probs[k:], np.repeat(probs[-1:], k, 0)])
+    return probs
+
+
+@torch.no_grad()
+def validate(stage: str, model: nn.Module, takes: list[Take], stats: Stats, cfg: NetConfig, device,
+             bf: nn.Module | None = None) -> dict[str, float]:
+    model.eval()
+    if stage == "bf":
+        correct = {h: 0 for h in L.HEADS}
+        total, loss = 0, 0.0
+        for t in takes:
+            mel = torch.as_tensor(stats.norm_mel(t.mel))[None].to(device)
+            lab = torch.as_tensor(t.labels.astype(np.int64))[None].to(device)
+            out = model(mel)
+            k = cfg.lookahead
+            loss += float(bf_loss(out, lab, k)) * (len(t) - k)
+            for h, head in enumerate(L.HEADS):
+                correct[head] += int((out[head][0, k:].argmax(-1) == lab[0, : len(t) - k, h]).sum())
+            total += len(t) - k
+        return {"val_loss": loss / total, **{f"acc_{h}": correct[h] / total for h in L.HEADS}}
+    errs_gt, errs_est, n = 0.0, 0.0, 0
+    for t in takes:
+        mel = torch.as_tensor(stats.norm_mel(t.mel))[None].to(device)
+        target = torch.as_tensor(t.joints)[None].to(device)
+        gt = torch.as_tensor(L.to_onehot(t.labels))[None].to(device)
+        errs_gt += float((model(gt, mel) - target).abs().mean()) * len(t)
+        if bf is not None:
+            est = torch.as_tensor(posteriors(bf, t.mel, stats, device, cfg.lookahead))[None].to(device)
+            errs_est += float((model(est, mel) - target).abs().mean()) * len(t)
+        n += len(t)
+    out = {"val_l1_mm_gt_onehot": 1000 * errs_gt / n}
+    if bf is not None:
+        out["val_l1_mm_estimated"] = 1000 * errs_est / n
+    out["val_loss"] = out.get("val_l1_mm_estimated", out["val_l1_mm_gt_onehot"]) / 1000
+    return out
+
+
+def save_checkpoint(path: Path, stage, model, opt, step, cfg, stats, extra) -> None:
+    m = model.module if hasattr(model, "module") else model
+    tmp = path.with_suffix(".tmp")
+    torch.save({"stage": stage, "config": cfg.to_dict(), "model": m.state_dict(), "optim": opt.state_dict(),
+                "step": step, "stats": stats.to_dict(), **extra}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, stage: str, cfg: NetConfig | None = None, map_location="cpu") -> dict:
+    """Load and check a checkpoint; refuses one whose stored config differs from ``cfg``."""
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise TrainError(f"{path}: cannot read checkpoint ({e})") from e
+    if ck.get("stage") != stage:
+        raise TrainError(f"{path}: a {ck.get('stage')!r} checkpoint, expected {stage!r}")
+    stored = NetConfig.from_dict(ck["config"])
+    if cfg is not None and stored != cfg:
+        diff = {k: (v, getattr(cfg, k)) for k, v in stored.to_dict().items() if getattr(cfg, k) != v}
+        raise TrainError(f"{path}: trained with a different config (stored, requested): {diff}")
+    ck["config_obj"] = stored
+    return ck
+
+
+def plot_curves(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, stage, title in ((axes[0], "bf", "bowing/fingering (cross-entropy)"),
+                             (axes[1], "motion", "motion (L1 + 0.3·disp, m)")):
+        tr = [r for r in rows if r["stage"] == stage and r.get("train_loss") not in (None, "")]
+        va = [r for r in rows if r["stage"] == stage and r.get("val_loss") not in (None, "")]
+        if tr:
+            ax.plot([r["step"] for r in tr], [float(r["train_loss"]) for r in tr], label="train", alpha=0.7)
+        if va:
+            ax.plot([r["step"] for r in va], [float(r["val_loss"]) for r in va], "o-", label="validation")
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take], stats: Stats,
+                run: Path, rank: int, world: int, device, log_rows: list[dict]) -> nn.Module:
+    from tqdm import tqdm
+
+    torch.manual_seed(a.seed + rank)
+    rng = np.random.default_rng([a.seed, rank, 0 if stage == "bf" else 1])
+    model = build_model(stage, cfg, stats, device)
+    opt = torch.optim.Adam(model.parameters(), lr=a.lr)
+    ck_path = run / f"{stage}.pt"
+    step = 0
+    if a.resume and ck_path.exists():
+        ck = load_checkpoint(ck_path, stage, cfg, map_location=device)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        step = int(ck["step"])
+        rng = np.random.default_rng([a.seed, rank, step])
+    ddp = model
+    if world > 1:
+        ddp = nn.parallel.DistributedDataParallel(model)
+    bf = None
+    if stage == "motion" and (run / "bf.pt").exists():
+        ckb = load_checkpoint(run / "bf.pt", "bf", cfg, map_location=device)
+        bf = BowingFingeringNet(cfg).to(device)
+        bf.load_state_dict(ckb["model"])
+    batch = a.batch_bf if stage == "bf" else a.batch_motion
+    k = cfg.lookahead if stage == "bf" else 0
+    bar = tqdm(total=a.steps, initial=step, desc=f"{stage} ({cfg.form})", disable=rank != 0, file=sys.stderr,
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    while step < a.steps:
+        ddp.train()
+        mel, lab, jts = sample_windows(train, batch, a.window + k, rng)
+        x = torch.as_tensor(stats.norm_mel(mel)).to(device)
+        if stage == "bf":
+            loss = bf_loss(ddp(x), torch.as_tensor(lab.astype(np.int64)).to(device), k)
+        else:
+            oh = torch.as_tensor(corrupt_onehot(lab, rng)).to(device)
+            loss = motion_loss(ddp(oh, x), torch.as_tensor(jts).to(device))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(ddp.parameters(), GRAD_CLIP)
+        opt.step()
+        step += 1
+        loss_value = float(loss.detach())
+        bar.update()
+        bar.set_postfix(loss=f"{loss_value:.4f}")
+        row = {"stage": stage, "step": step, "train_loss": loss_value, "time_s": time.perf_counter() - t0}
+        if step % a.val_every == 0 or step == a.steps:
+            if rank == 0:
+                row.update(validate(stage, model, val, stats, cfg, device, bf))
+                save_checkpoint(ck_path, stage, model, opt, step, cfg, stats,
+                                {"train_seconds": time.perf_counter() - t0})
+                bar.write(f"{stage} step {step}: " + ", ".join(
+                    f"{kk}={v:.4f}" for kk, v in row.items() if kk.startswith(("val", "acc"))))
+        if rank == 0 and (step % 10 == 0 or "val_loss" in row):
+            log_rows.append(row)
+    bar.close()
+    return model
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m offline_train.train", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True, help="run folder")
+    ap.add_argument("--stage", choices=("bf", "motion", "both"), default="both")
+    ap.add_argument("--form", choices=("causal", "bidirectional"), default="causal")
+    ap.add_argument("--preset", choices=("rt", "paper"), default="rt")
+    ap.add_argument("--lookahead", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=STEPS, help="optimiser steps per stage")
+    ap.add_argument("--batch-bf", type=int, default=BATCH_BF)
+    ap.add_argument("--batch-motion", type=int, default=BATCH_MOTION)
+    ap.add_argument("--window", type=int, default=WINDOW)
+    ap.add_argument("--lr", type=float, default=LR)
+    ap.add_argument("--val-every", type=int, default=VAL_EVERY)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
+    ap.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    rank, world, device = setup_distributed()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    elif world > 1 and device.type == "cpu":
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
+    try:
+        cfg = preset(a.preset, a.form, a.lookahead)
+        train = load_split(a.data, "train")
+        val = load_split(a.data, "validation")
+    except (DataError, ValueError) as e:
+        print(f"train: error: {e}", file=sys.stderr)
+        return 2
+    run = a.out
+    run.mkdir(parents=True, exist_ok=True)
+    stats_path = run / "stats.json"
+    if a.resume and stats_path.exists():
+        stats = Stats.from_dict(json.loads(stats_path.read_text()))
+    else:
+        stats = Stats.from_takes(train)
+        if rank == 0:
+            stats_path.write_text(json.dumps(stats.to_dict()))
+    if rank == 0:
+        (run / "config.json").write_text(json.dumps({"net": cfg.to_dict(), "args": {k: str(v) for k, v in
+                                                      vars(a).items()}, "world_size": world}, indent=2))
+    log_rows: list[dict] = []
+    stages = ("bf", "motion") if a.stage == "both" else (a.stage,)
+    try:
+        for stage in stages:
+            train_stage(stage, a, cfg, train, val, stats, run, rank, world, device, log_rows)
+    except TrainError as e:
+        print(f"train: error: {e}", file=sys.stderr)
+        return 2
+    if rank == 0:
+        log_csv = run / "log.csv"
+        old = list(csv.DictReader(open(log_csv))) if (a.resume and log_csv.exists()) else []
+        rows = old + log_rows
+        keys = sorted({k for r in rows for k in r}, key=lambda k: (k not in ("stage", "step"), k))
+        with open(log_csv, "w", newline="") as f:
+            w = csv.DictWriter(f, keys)
+            w.writeheader()
+            w.writerows(rows)
+        last = {s: [r for r in rows if r["stage"] == s and r.get("val_loss") not in (None, "")][-1:]
+                for s in stages}
+        summary = {"final": last, "config": cfg.to_dict()}
+        (run / "log.json").write_text(json.dumps(summary, indent=2, default=str))
+        for r in rows:
+            r["step"] = int(r["step"])
+        plot_curves(rows, run / "loss_curve.png")
+        print(f"train: checkpoints, log.csv, log.json, loss_curve.png in {run}")
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

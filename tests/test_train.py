@@ -1,0 +1,102 @@
+"""Training on a tiny synthetic dataset: loss goes down, checkpoints are checked, DDP runs."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from models import labels as L
+from models import skeleton as S
+from models.networks import preset
+from offline_train import train as TR
+from offline_train.data import Stats, corrupt_onehot, load_split, sample_windows
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _take(rng, T=400):
+    """Labels in segments; mel carries the string as a band of energy; joints follow the labels."""
+    seg = np.repeat(rng.integers(0, 4, T // 40 + 1), 40)[:T]
+    lab = np.stack([seg % 2, seg, (seg + 1) % 5, seg * 2], 1).astype(np.int8)
+    mel = rng.normal(-8, 0.5, (T, 128)).astype(np.float32)
+    for s in range(4):
+        mel[lab[:, 1] == s, 20 * s : 20 * s + 20] += 6
+    base = np.zeros((75, 3), np.float32)
+    base[:, 2] = np.linspace(0, 1.7, 75)
+    joints = base[None] + 0.05 * lab[:, 1, None, None].astype(np.float32)
+    return mel, lab, joints
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 4), ("validation", 1), ("test", 1)):
+        (root / split).mkdir()
+        for i in range(n):
+            mel, lab, j = _take(rng)
+            np.savez(root / split / f"t{i}.npz", mel=mel, labels=lab, joints=j, fps=np.int64(60),
+                     parents=S.PARENTS, performer=np.str_("p"), source=np.str_("synthetic"))
+    return root
+
+
+def test_windows_and_corruption(tiny):
+    takes = load_split(tiny, "train")
+    rng = np.random.default_rng(1)
+    mel, lab, j = sample_windows(takes, 3, 64, rng)
+    assert mel.shape == (3, 64, 128) and lab.shape == (3, 64, 4) and j.shape == (3, 64, 75, 3)
+    oh = corrupt_onehot(lab, rng)
+    assert oh.shape == (3, 64, 27)
+    o = 0
+    for h in L.HEADS:  # each head's block stays a distribution
+        np.testing.assert_allclose(oh[..., o : o + L.N_CLASSES[h]].sum(-1), 1.0, atol=1e-5)
+        o += L.N_CLASSES[h]
+    agree = np.mean(L.from_onehot(oh.reshape(-1, 27)) == lab.reshape(-1, 4))
+    assert 0.6 < agree < 1.0  # corrupted, but mostly right
+
+
+def test_a_few_steps_lower_the_loss(tiny, tmp_path):
+    run = tmp_path / "run"
+    rc = TR.main(["--data", str(tiny), "--out", str(run), "--steps", "60", "--val-every", "30",
+                  "--window", "64", "--batch-motion", "8", "--seed", "0"])
+    assert rc == 0
+    rows = [r for r in __import__("csv").DictReader(open(run / "log.csv"))]
+    for stage in ("bf", "motion"):
+        tr = [float(r["train_loss"]) for r in rows if r["stage"] == stage]
+        assert np.mean(tr[-2:]) < 0.8 * np.mean(tr[:2]), f"{stage}: {tr[:2]} → {tr[-2:]}"
+    assert (run / "loss_curve.png").stat().st_size > 10_000
+    summary = json.loads((run / "log.json").read_text())
+    assert summary["final"]["motion"][0]["val_l1_mm_estimated"] > 0
+    ck = TR.load_checkpoint(run / "bf.pt", "bf")
+    assert ck["config_obj"] == preset("rt", "causal") and ck["step"] == 60
+    Stats.from_dict(ck["stats"])
+    with pytest.raises(TR.TrainError, match="different config"):
+        TR.load_checkpoint(run / "bf.pt", "bf", preset("rt", "bidirectional"))
+    with pytest.raises(TR.TrainError, match="expected 'motion'"):
+        TR.load_checkpoint(run / "bf.pt", "motion")
+    # resume continues from the stored step
+    rc = TR.main(["--data", str(tiny), "--out", str(run), "--steps", "70", "--val-every", "70",
+                  "--window", "64", "--batch-motion", "8", "--resume", "--stage", "bf"])
+    assert rc == 0 and torch.load(run / "bf.pt", weights_only=False)["step"] == 70
+
+
+def test_bad_data_folder(tmp_path, capsys):
+    assert TR.main(["--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "no .npz files" in capsys.readouterr().err
+
+
+def test_ddp_two_cpu_processes_run_a_step(tiny, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+           "-m", "offline_train.train", "--data", str(tiny), "--out", str(run), "--steps", "2",
+           "--val-every", "2", "--window", "32", "--batch-motion", "4", "--batch-bf", "2"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["world_size"] == 2
+    assert torch.load(run / "motion.pt", weights_only=False)["step"] == 2
