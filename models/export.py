@@ -1,0 +1,172 @@
+"""The streaming step graph (DESIGN.md §7) and its ONNX export (torch).
+
+:class:`StreamingStack` runs the causal bowing/fingering network and the
+motion network over ``n ≥ 1`` new frames, with every piece of context as an
+explicit state: the last ``k - 1`` input frames of each causal time
+convolution, each LSTM's ``h`` and ``c``, and (with look-ahead) the delay
+line that holds the motion network's mel input back by ``lookahead`` frames.
+Zeros are the initial states. Normalisation (per-bin mel mean/std) is inside
+the graph: the engine feeds raw log-mel from :mod:`models.features`.
+
+Contract of the exported file: input ``mel`` float32 [1, n, 128] and
+``in_state_*``; outputs ``bow``, ``string``, ``finger``, ``position``
+(posteriors [1, n, C]), ``joints`` [1, n, 75, 3] (metres, native frame) and
+``out_state_X`` for every ``in_state_X``. With look-ahead k, the outputs of a
+call describe the frames ``k`` frames before the newest input frames.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import labels as L
+from . import skeleton as S
+from .features import FeatureConfig
+from .networks import CRNN, BowingFingeringNet, MotionNet, NetConfig
+
+FORMAT_VERSION = "1"
+OPSET = 17
+
+
+class StreamingStack(nn.Module):
+    """Step graph: (mel [1, n, M], *states) → (4 posteriors, joints, *new states)."""
+
+    def __init__(self, bf: BowingFingeringNet, motion: MotionNet, mel_mean: np.ndarray, mel_std: np.ndarray):
+        super().__init__()
+        if bf.cfg.bidirectional or motion.cfg.bidirectional:
+            raise ValueError("only the causal form streams; the bidirectional form needs the whole piece")
+        self.bf, self.motion, self.cfg = bf.eval(), motion.eval(), bf.cfg
+        self.register_buffer("mel_mean", torch.as_tensor(mel_mean, dtype=torch.float32))
+        self.register_buffer("mel_std", torch.as_tensor(mel_std, dtype=torch.float32))
+        self.specs = self._state_specs()
+        self.eval()  # the step graph is inference only (BatchNorm running stats, no dropout)
+
+    # ------------------------------------------------------------------ states
+    def _state_specs(self) -> list[tuple[str, tuple[int, ...]]]:
+        specs: list[tuple[str, tuple[int, ...]]] = []
+        for ti, trunk in enumerate(self.bf.trunks):
+            f = self.cfg.n_mels
+            c_in = 1
+            for bi, block in enumerate(trunk.blocks):
+                if block.conv.context:
+                    specs.append((f"bf{ti}_conv{bi}", (1, c_in, block.conv.context, f)))
+                c_in = block.conv.conv.out_channels
+                f //= block.pool.kernel_size[1]
+            lstm = trunk.lstm
+            specs += [(f"bf{ti}_h", (lstm.num_layers, 1, lstm.hidden_size)),
+                      (f"bf{ti}_c", (lstm.num_layers, 1, lstm.hidden_size))]
+        for name in self.motion.branch_names:
+            lstm = self.motion.lstms[name]
+            specs += [(f"motion_{name}_h", (lstm.num_layers, 1, lstm.hidden_size)),
+                      (f"motion_{name}_c", (lstm.num_layers, 1, lstm.hidden_size))]
+        if self.cfg.lookahead:
+            specs.append(("mel_delay", (1, self.cfg.lookahead, self.cfg.n_mels)))
+        return specs
+
+    def initial_states(self) -> list[torch.Tensor]:
+        return [torch.zeros(shape) for _, shape in self.specs]
+
+    # ------------------------------------------------------------------ step
+    def _trunk_step(self, trunk: CRNN, x: torch.Tensor, st: dict, ti: int, new: dict) -> torch.Tensor:
+        h = x.unsqueeze(1)  # (1, 1, n, M)
+        for bi, block in enumerate(trunk.blocks):
+            if block.conv.context:
+                key = f"bf{ti}_conv{bi}"
+                h = torch.cat([st[key], h], dim=2)  # (1, C, ctx + n, F)
+                new[key] = h[:, :, -block.conv.context :]
+            h = block.act(block.pool(block.bn(block.conv.conv(h))))  # (1, C', n, F')
+        B, C, T, Fq = h.shape
+        feats = h.permute(0, 2, 1, 3).reshape(B, T, C * Fq)
+        y, (hh, cc) = trunk.lstm(feats, (st[f"bf{ti}_h"], st[f"bf{ti}_c"]))
+        new[f"bf{ti}_h"], new[f"bf{ti}_c"] = hh, cc
+        return y  # (1, n, H)
+
+    def forward(self, mel: torch.Tensor, *states: torch.Tensor):
+        st = {name: s for (name, _), s in zip(self.specs, states, strict=True)}
+        new: dict[str, torch.Tensor] = {}
+        x = (mel - self.mel_mean) / self.mel_std  # (1, n, M)
+        if self.cfg.shared_trunk:
+            y = self._trunk_step(self.bf.trunks[0], x, st, 0, new)
+            logits = {h: self.bf.heads[h](y) for h in L.HEADS}
+        else:
+            logits = {h: self.bf.heads[h](self._trunk_step(self.bf.trunks[i], x, st, i, new))
+                      for i, h in enumerate(L.HEADS)}
+        post = {h: torch.softmax(logits[h], dim=-1) for h in L.HEADS}  # (1, n, C) each
+        mx = x
+        if self.cfg.lookahead:
+            line = torch.cat([st["mel_delay"], x], dim=1)  # (1, k + n, M)
+            mx = line[:, : x.shape[1]]
+            new["mel_delay"] = line[:, x.shape[1] :]
+        m = self.motion
+        emb = torch.cat([m.emb_onehot(torch.cat([post[h] for h in L.HEADS], -1)), m.emb_mel(mx)], -1)
+        parts = {}
+        for name in m.branch_names:
+            y, (hh, cc) = m.lstms[name](emb, (st[f"motion_{name}_h"], st[f"motion_{name}_c"]))
+            new[f"motion_{name}_h"], new[f"motion_{name}_c"] = hh, cc
+            parts[name] = m.outs[name](y)
+        joints = m.assemble(parts)  # (1, n, 75, 3)
+        return (*[post[h] for h in L.HEADS], joints, *[new[name] for name, _ in self.specs])
+
+    @torch.no_grad()
+    def offline(self, mel: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The whole-sequence causal model on raw log-mel (1, T, M): what streaming must reproduce."""
+        self.eval()
+        x = (mel - self.mel_mean) / self.mel_std
+        logits = self.bf(x)
+        post = {h: torch.softmax(logits[h], -1) for h in L.HEADS}
+        k = self.cfg.lookahead
+        mx = torch.cat([torch.zeros_like(x[:, :k]), x[:, : x.shape[1] - k]], 1) if k else x
+        joints = self.motion(torch.cat([post[h] for h in L.HEADS], -1), mx)
+        return post, joints
+
+
+def metadata(cfg: NetConfig, feat: FeatureConfig, mel_mean, mel_std, training_data: str,
+             extra: dict | None = None) -> dict[str, str]:
+    """The model file's metadata_props (all values strings; JSON where structured)."""
+    md = {
+        "format_version": FORMAT_VERSION,
+        "sample_rate": str(feat.sample_rate),
+        "fps": str(feat.fps),
+        "n_fft": str(feat.n_fft),
+        "hop": str(feat.hop),
+        "mel": json.dumps(feat.to_dict()),
+        "lookahead_frames": str(cfg.lookahead),
+        "normalisation": json.dumps({"mel_mean": np.asarray(mel_mean).tolist(),
+                                     "mel_std": np.asarray(mel_std).tolist(), "applied": "in-graph"}),
+        "skeleton_id": S.SKELETON_ID,
+        "joint_names": json.dumps(list(S.NAMES)),
+        "parents": json.dumps(S.PARENTS.tolist()),
+        "label_layout": json.dumps({"heads": list(L.HEADS),
+                                    "classes": {h: list(c) for h, c in L.CLASSES.items()}}),
+        "net_config": json.dumps(cfg.to_dict()),
+        "training_data": training_data,
+    }
+    md.update({k: str(v) for k, v in (extra or {}).items()})
+    return md
+
+
+def export_onnx(stack: StreamingStack, path: str, md: dict[str, str]) -> None:
+    """Write the step graph with a dynamic frame axis and the metadata."""
+    import onnx
+
+    n = 3
+    mel = torch.zeros(1, n, stack.cfg.n_mels)
+    states = stack.initial_states()
+    in_names = ["mel"] + [f"in_state_{s}" for s, _ in stack.specs]
+    out_names = list(L.HEADS) + ["joints"] + [f"out_state_{s}" for s, _ in stack.specs]
+    dyn = {"mel": {1: "n"}, "joints": {1: "n"}, **{h: {1: "n"} for h in L.HEADS}}
+    torch.onnx.export(stack, (mel, *states), path, input_names=in_names, output_names=out_names,
+                      dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
+                      training=torch.onnx.TrainingMode.EVAL)
+    stack.eval()
+    model = onnx.load(path)
+    del model.metadata_props[:]
+    for k, v in md.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.checker.check_model(model)
+    onnx.save(model, path)
