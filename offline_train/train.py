@@ -286,8 +286,9 @@ def main(argv=None) -> int:
         if rank == 0:
             stats_path.write_text(json.dumps(stats.to_dict()))
     if rank == 0:
-        (run / "config.json").write_text(json.dumps({"net": cfg.to_dict(), "args": {k: str(v) for k, v in
-                                                      vars(a).items()}, "world_size": world}, indent=2))
+        run_cfg = {"net": cfg.to_dict(), "fps": train[0].fps, "world_size": world,
+                   "args": {k: str(v) for k, v in vars(a).items()}}
+        (run / "config.json").write_text(json.dumps(run_cfg, indent=2))
     log_rows: list[dict] = []
     stages = ("bf", "motion") if a.stage == "both" else (a.stage,)
     try:

@@ -100,3 +100,24 @@ def test_ddp_two_cpu_processes_run_a_step(tiny, tmp_path):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["world_size"] == 2
     assert torch.load(run / "motion.pt", weights_only=False)["step"] == 2
+
+
+def test_export_cli_writes_a_checked_model_file(tiny, tmp_path):
+    from offline_train import export as EX
+
+    run = tmp_path / "run"
+    assert TR.main(["--data", str(tiny), "--out", str(run), "--steps", "4", "--val-every", "4",
+                    "--window", "32", "--batch-motion", "4", "--lookahead", "1"]) == 0
+    out = tmp_path / "m.onnx"
+    assert EX.main([str(run), "--out", str(out), "--check-frames", "120"]) == 0
+    import onnx
+
+    props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert props["lookahead_frames"] == "1" and props["fps"] == "60"
+    assert json.loads(props["training_data"])["data"] == str(tiny)
+    # a bidirectional run is refused with a clear message
+    bi = tmp_path / "bi"
+    assert TR.main(["--data", str(tiny), "--out", str(bi), "--steps", "2", "--val-every", "2",
+                    "--window", "32", "--batch-motion", "4", "--form", "bidirectional"]) == 0
+    assert EX.main([str(bi), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert not (tmp_path / "x.onnx").exists()

@@ -1,0 +1,120 @@
+"""Export a trained causal run as the engine's streaming model file.
+
+    python -m offline_train.export RUN --out FILE.onnx [--check-frames 600]
+
+RUN holds ``bf.pt`` and ``motion.pt`` from :mod:`offline_train.train` (causal
+form, same config). The file is checked after writing: chunked streaming
+through onnxruntime must equal the whole-sequence causal torch model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.export import StreamingStack, export_onnx, metadata
+from models.features import FeatureConfig
+from models.networks import BowingFingeringNet, MotionNet
+
+from .data import Stats
+from .train import TrainError, load_checkpoint
+
+STREAM_TOLERANCE = 1e-4
+
+
+def load_stack(run: Path) -> tuple[StreamingStack, dict]:
+    ckb = load_checkpoint(run / "bf.pt", "bf")
+    ckm = load_checkpoint(run / "motion.pt", "motion", ckb["config_obj"])
+    cfg = ckb["config_obj"]
+    if cfg.bidirectional:
+        raise TrainError(f"{run}: a bidirectional run cannot stream; export a causal run")
+    bf, mo = BowingFingeringNet(cfg), MotionNet(cfg)
+    bf.load_state_dict(ckb["model"])
+    mo.load_state_dict(ckm["model"])
+    stats = Stats.from_dict(ckb["stats"])
+    return StreamingStack(bf, mo, stats.mel_mean, stats.mel_std), {"bf": ckb, "motion": ckm, "stats": stats}
+
+
+def run_fps(run: Path) -> int:
+    cfg = run / "config.json"
+    if not cfg.exists():
+        raise TrainError(f"{run}: no config.json (not a run folder from offline_train.train?)")
+    return int(json.loads(cfg.read_text())["fps"])
+
+
+def describe_training_data(run: Path) -> str:
+    cfg = run / "config.json"
+    data = "unknown"
+    if cfg.exists():
+        data = json.loads(cfg.read_text()).get("args", {}).get("data", "unknown")
+    summary = Path(data) / "summary.json"
+    if summary.exists():
+        s = json.loads(summary.read_text())
+        return json.dumps({"data": data, "minutes": s.get("minutes"), "pieces": s.get("pieces_by_source"),
+                           "performers": sorted(s.get("performers", {})),
+                           "sounds": sorted(s.get("sounds", {}))})
+    return json.dumps({"data": data})
+
+
+def stream_check(path: Path, stack: StreamingStack, frames: int, seed: int = 0) -> float:
+    """Max |ONNX chunked − torch whole| over all outputs on random log-mel; raises above tolerance."""
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((1, frames, stack.cfg.n_mels))
+    mel = (stack.mel_mean.numpy() + stack.mel_std.numpy() * noise).astype(np.float32)
+    post, joints = stack.offline(torch.as_tensor(mel))
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    names = [o.name for o in sess.get_outputs()]
+    states = {f"in_state_{n}": np.zeros(s, np.float32) for n, s in stack.specs}
+    got: dict[str, list] = {k: [] for k in ("bow", "string", "finger", "position", "joints")}
+    i = 0
+    while i < frames:
+        n = int(rng.integers(1, 9))
+        out = dict(zip(names, sess.run(None, {"mel": mel[:, i : i + n], **states}), strict=True))
+        states = {f"in_state_{s}": out[f"out_state_{s}"] for s, _ in stack.specs}
+        for k in got:
+            got[k].append(out[k])
+        i += n
+    err = float(np.max(np.abs(np.concatenate(got["joints"], 1) - joints.numpy())))
+    for h in ("bow", "string", "finger", "position"):
+        err = max(err, float(np.max(np.abs(np.concatenate(got[h], 1) - post[h].numpy()))))
+    if err > STREAM_TOLERANCE:
+        raise TrainError(f"{path}: streaming differs from the causal model by {err:.2e} "
+                         f"(> {STREAM_TOLERANCE})")
+    return err
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m offline_train.export", description=__doc__.split("\n")[0])
+    ap.add_argument("run", type=Path, help="training run folder (bf.pt, motion.pt)")
+    ap.add_argument("--out", type=Path, required=True, help="output .onnx file")
+    ap.add_argument("--fps", type=int, default=None, help="override the frame rate stored with the data")
+    ap.add_argument("--check-frames", type=int, default=600)
+    a = ap.parse_args(argv)
+    try:
+        stack, cks = load_stack(a.run)
+        feat = FeatureConfig(fps=a.fps or run_fps(a.run))
+        stats = cks["stats"]
+        md = metadata(stack.cfg, feat, stats.mel_mean, stats.mel_std, describe_training_data(a.run),
+                      {"bf_steps": cks["bf"]["step"], "motion_steps": cks["motion"]["step"]})
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = a.out.with_suffix(".tmp.onnx")
+        export_onnx(stack, str(tmp), md)
+        err = stream_check(tmp, stack, a.check_frames)
+        tmp.replace(a.out)
+    except (TrainError, OSError, KeyError) as e:
+        print(f"export: error: {e}", file=sys.stderr)
+        return 2
+    size = a.out.stat().st_size
+    print(f"export: wrote {a.out} ({size / 1e6:.2f} MB), streaming check max |diff| = {err:.1e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
