@@ -10,12 +10,13 @@
 - ``.mp4``: H.264 video at ``--fps`` (default 30) with the matching slice of the file's audio
   muxed as AAC, so picture and sound stay in sync.
 
-Every picture has two panels — the skeleton seen from the front (x–z, from the audience, so
-the performer's right is on the left) and from the performer's right side (y–z, audience to the
-right) — with the violin (endpin → bridge → nut → scroll and a body outline) and the bow
-(frog → tip, with an arrow for the stroke direction), a readout of the four labels and the time,
-and a strip with the log-mel spectrogram and the label timeline around the current time with a
-cursor. Axis limits are fixed from all frames of the file, so nothing jumps.
+Every picture shows the skeleton from the front (x–z, from the audience, so the performer's
+right is on the left), from the performer's right side (y–z, audience to the right) and from
+above (x–y, audience at the bottom: the angle of the bow to the strings), with the violin
+(endpin → bridge → nut → scroll and a body outline) and the bow (frog → tip, with an arrow for
+the stroke direction); a readout of the four labels and the time; and a strip with the log-mel
+spectrogram and the label timeline around the current time with a cursor. Axis limits are fixed
+from all frames of the file, so nothing jumps.
 
 The input layout (written by the dataset builder, frames aligned one to one; frame ``t`` is the
 pose at ``(t + 1) / fps`` seconds, DESIGN.md §3):
@@ -44,6 +45,8 @@ background (matplotlib Agg), so a 10 s clip at 20 fps renders in a few seconds.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -83,6 +86,8 @@ SINGLE_PAGE_MAX_S = 12.0  # clips up to this long show their whole length in the
 PAGE_LEAD_S = 1.0  # a new strip page starts this long before the cursor
 AUDIO_TOLERANCE_FRAMES = 2  # audio may differ from T / fps by this many frames
 GIF_SIZE_WARN_BYTES = 8 * 2**20
+X264_PRESET, X264_CRF = "veryfast", 23  # H.264 speed preset and constant quality (lower: better)
+AAC_BITRATE = "160k"  # bits per second of the MP4's sound
 GIF_COLOURS = 255  # palette entries; the 256th is the transparent "unchanged" index
 
 # drawing
@@ -389,6 +394,22 @@ def violin_outline(violin: np.ndarray) -> np.ndarray:
     return pts.astype(np.float32)
 
 
+def stroke_arrows(bow: np.ndarray, bow_codes: np.ndarray, length: float = BOW_ARROW_M) -> np.ndarray:
+    """Arrow (tail at the frog, head) showing which way the bow travels, per frame.
+
+    bow: (T, 2, 3) metres, frog and tip; bow_codes: (T,) codes (models/labels.py). On a down-bow
+    the hand pulls the bow away from the string, so it travels towards its frog end (tip → frog);
+    on an up-bow towards its tip. Returns (T, 2, 3) float64 metres, tail and head; NaN where the
+    bow label is none.
+    """
+    b = np.asarray(bow, dtype=np.float64)
+    frog, tip = b[:, 0], b[:, 1]
+    along = tip - frog
+    along /= np.maximum(np.linalg.norm(along, axis=-1, keepdims=True), 1e-9)
+    sign = np.select([bow_codes == L.UP, bow_codes == L.DOWN], [1.0, -1.0], np.nan)
+    return np.stack([frog, frog + (sign * length)[:, None] * along], axis=1)
+
+
 def scene_limits(clip: Clip) -> tuple[np.ndarray, np.ndarray]:
     """Axis limits over all frames of joints, violin (with its outline) and bow: (lo, hi) (3,) metres.
 
@@ -484,10 +505,7 @@ class PreviewFigure:
     """
 
     def __init__(self, clip: Clip, scale: float = 1.0) -> None:
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # Agg, whatever pyplot's backend
         from matplotlib.figure import Figure
 
         if not scale > 0:
@@ -503,13 +521,26 @@ class PreviewFigure:
         bones = np.array([(int(p), j) for j, p in enumerate(clip.parents) if p >= 0], dtype=np.int64)
         self._bones = {name: bones[self._part[bones[:, 1]] == i] for i, name in enumerate(BONE_COLOURS)}
         self._outline = violin_outline(clip.violin) if clip.violin is not None else None
+        self._arrows = stroke_arrows(clip.bow, clip.labels[:, 0]) if clip.bow is not None else None
         self._lo, self._hi = scene_limits(clip)
         self._build_panels()
         self._build_readout()
         self._build_strip()
-        self.fig.suptitle(f"{clip.name}  \u2014  performer {clip.performer}  \u00b7  source {clip.source}",
-                          x=PANEL_LEFT_IN / FIG_W_IN, y=1 - 0.12 / FIG_H_IN, ha="left", va="top",
-                          fontsize=14, fontweight="bold")
+        self._fit_title()
+
+    def _fit_title(self) -> None:
+        """Title "name — performer · source"; a long name is shortened with an ellipsis to fit the width."""
+        clip = self.clip
+        tail = f"  \u2014  performer {clip.performer}  \u00b7  source {clip.source}"
+        title = self.fig.suptitle(clip.name + tail, x=PANEL_LEFT_IN / FIG_W_IN, y=1 - 0.12 / FIG_H_IN,
+                                  ha="left", va="top", fontsize=14, fontweight="bold")
+        self.title = title
+        renderer = self.canvas.get_renderer()
+        room = self.fig.bbox.width * (1 - (PANEL_LEFT_IN + STRIP_RIGHT_IN) / FIG_W_IN)
+        name = clip.name
+        while title.get_window_extent(renderer).width > room and len(name) > 1:
+            name = name[: max(1, int(len(name) * 0.9))]
+            title.set_text(name.rstrip() + "\u2026" + tail)
 
     # ---- construction
     def _fx(self, inches: float) -> float:
@@ -696,7 +727,6 @@ class PreviewFigure:
         self.set_window(*window)
         pose = clip.joints[frame]  # (75, 3)
         codes = clip.labels[frame]
-        bow_code = int(codes[0])
         for view, (h, v) in VIEWS.items():
             art = self._art[view]
             p2 = pose[:, (h, v)]
@@ -712,15 +742,10 @@ class PreviewFigure:
                 frog, tip = clip.bow[frame][:, (h, v)]
                 art["bow"].set_data([frog[0], tip[0]], [frog[1], tip[1]])
                 art["frog"].set_data([frog[0]], [frog[1]])
-                d3 = clip.bow[frame][1] - clip.bow[frame][0]
-                d3 = d3 / max(float(np.linalg.norm(d3)), 1e-9)
-                # down-bow: the bow travels towards its frog end (the hand pulls away from the string);
-                # up-bow: towards its tip
-                sign = {L.DOWN: -1.0, L.UP: 1.0}.get(bow_code, 0.0)
-                head = frog + sign * BOW_ARROW_M * d3[[h, v]]
+                tail, head = self._arrows[frame][:, (h, v)]
                 art["arrow"].xy = (float(head[0]), float(head[1]))
-                art["arrow"].set_position((float(frog[0]), float(frog[1])))
-                art["arrow"].set_visible(sign != 0.0)
+                art["arrow"].set_position((float(tail[0]), float(tail[1])))
+                art["arrow"].set_visible(bool(np.all(np.isfinite(head))))
         t = clip.frame_time(frame)
         self._time_text.set_text(f"t = {t:7.3f} s")
         self._frame_text.set_text(f"frame {frame} of {clip.n_frames}  \u00b7  {clip.fps} fps  \u00b7  "
@@ -777,9 +802,13 @@ def render_png(clip: Clip, out: str | Path, frame: int | None = None, scale: flo
 
 
 def _ffmpeg() -> str:
-    import imageio_ffmpeg
+    """Path of the ffmpeg binary that imageio-ffmpeg ships (or finds)."""
+    try:
+        import imageio_ffmpeg
 
-    return imageio_ffmpeg.get_ffmpeg_exe()
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except (ImportError, RuntimeError) as e:
+        raise PreviewError(f"GIF and MP4 output need ffmpeg: pip install imageio-ffmpeg ({e})") from e
 
 
 def _frames(fig: PreviewFigure, clip: Clip, frames: np.ndarray, start: float, end: float, progress: bool,
@@ -795,23 +824,30 @@ def _even(img: np.ndarray) -> np.ndarray:
     return img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2]
 
 
-def _pipe(cmd: list[str], frames: Iterator[np.ndarray], err_path: Path, out: Path) -> int:
-    """Feed RGB frames to an ffmpeg command reading rawvideo on stdin; returns the frame count."""
-    n = 0
-    with open(err_path, "wb") as err:
+def _pipe(cmd: list[str], frames: Iterator[np.ndarray], tmp: Path, out: Path) -> int:
+    """Run ``cmd`` (ffmpeg reading rawvideo on stdin, writing its last argument inside ``tmp``),
+    feed it RGB frames, then move its output to ``out``; returns the number of frames written.
+
+    ``out`` is only replaced once ffmpeg succeeded; a failure raises :class:`PreviewError` with the
+    end of ffmpeg's log.
+    """
+    n, log = 0, tmp / "ffmpeg.log"
+    with open(log, "wb") as err:
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)
         try:
             for img in frames:
                 proc.stdin.write(np.ascontiguousarray(img).tobytes())
                 n += 1
         except BrokenPipeError:
-            pass
+            pass  # ffmpeg stopped reading: its exit status and log say why
         finally:
-            proc.stdin.close()
+            with contextlib.suppress(BrokenPipeError):
+                proc.stdin.close()
             rc = proc.wait()
     if rc != 0:
-        msg = err_path.read_text(errors="replace").strip().splitlines()[-5:]
+        msg = log.read_text(errors="replace").strip().splitlines()[-5:]
         raise PreviewError(f"ffmpeg failed writing {out} (exit {rc}): {' | '.join(msg)}")
+    shutil.move(cmd[-1], out)
     return n
 
 
@@ -847,8 +883,9 @@ def render_gif(clip: Clip, out: str | Path, start: float = 0.0, duration: float 
         Image.fromarray(rgba.reshape(16, 16, 4), "RGBA").save(pal_png)
         w, h = fig.size
         cmd = [_ffmpeg(), "-y", "-loglevel", "error", *_raw_input((w, h), fps), "-i", str(pal_png),
-               "-lavfi", "[0:v][1:v]paletteuse=dither=none:diff_mode=rectangle", "-loop", "0", str(out)]
-        n = _pipe(cmd, _frames(fig, clip, frames, start, end, progress, "gif"), Path(tmp) / "ffmpeg.log", out)
+               "-lavfi", "[0:v][1:v]paletteuse=dither=none:diff_mode=rectangle", "-loop", "0",
+               str(Path(tmp) / "out.gif")]
+        n = _pipe(cmd, _frames(fig, clip, frames, start, end, progress, "gif"), Path(tmp), out)
     if out.stat().st_size > GIF_SIZE_WARN_BYTES:
         print(f"warning: {out} is {out.stat().st_size / 2**20:.1f} MB; use a shorter --duration, lower --fps "
               "or .mp4", file=sys.stderr)
@@ -880,11 +917,12 @@ def render_mp4(clip: Clip, out: str | Path, start: float = 0.0, duration: float 
         wav = Path(tmp) / "audio.wav"
         sf.write(wav, audio, clip.sr, subtype="PCM_16")
         cmd = [_ffmpeg(), "-y", "-loglevel", "error", *_raw_input((w // 2 * 2, h // 2 * 2), fps),
-               "-i", str(wav), "-map", "0:v", "-map", "1:a", "-c:v", "libx264", "-preset", "veryfast",
-               "-crf", "23", "-pix_fmt", "yuv420p", "-c:a", "aac", "-b:a", "160k", "-movflags", "+faststart",
-               str(out)]
+               "-i", str(wav), "-map", "0:v", "-map", "1:a", "-c:v", "libx264", "-preset", X264_PRESET,
+               "-crf", str(X264_CRF), "-pix_fmt", "yuv420p", "-c:a", "aac", "-b:a", AAC_BITRATE,
+               "-movflags", "+faststart",
+               str(Path(tmp) / "out.mp4")]
         video = (_even(img) for img in _frames(fig, clip, frames, start, end, progress, "mp4"))
-        n = _pipe(cmd, video, Path(tmp) / "ffmpeg.log", out)
+        n = _pipe(cmd, video, Path(tmp), out)
     return RenderResult(out, n, start, end)
 
 

@@ -156,12 +156,12 @@ def clip(npz_path) -> P.Clip:
     return P.load_clip(npz_path)
 
 
-def _write(tmp_path: Path, name: str = "x.npz", drop: tuple[str, ...] = (), **changes) -> Path:
+def _write(tmp_path: Path, filename: str = "x.npz", drop: tuple[str, ...] = (), **changes) -> Path:
     arrays = synthetic_arrays(duration=1.0)
     arrays.update(changes)
     for k in drop:
         del arrays[k]
-    p = tmp_path / name
+    p = tmp_path / filename
     np.savez(p, **arrays)
     return p
 
@@ -232,6 +232,44 @@ def test_violin_outline_is_a_body_of_the_right_size(clip):
     assert np.all((width > 0.34) & (width < 0.40))  # body length 0.356 m is its longest chord
     endpin = clip.violin[:, 3]
     assert np.allclose(out[:, 0], endpin, atol=1e-5)
+
+
+def test_stroke_arrow_points_the_way_the_bow_travels(clip):
+    arrows = P.stroke_arrows(clip.bow, clip.labels[:, 0])
+    frog, tip = clip.bow[:, 0], clip.bow[:, 1]
+    towards_tip = np.sum((arrows[:, 1] - arrows[:, 0]) * (tip - frog), axis=-1)
+    bow = clip.labels[:, 0]
+    assert np.all(towards_tip[bow == L.UP] > 0) and np.all(towards_tip[bow == L.DOWN] < 0)
+    assert np.all(np.isnan(arrows[bow == L.NONE["bow"], 1]))
+    # in the synthetic file the frog moves away from the bow's contact point exactly on down-bows
+    travel = np.sum(np.gradient(frog, axis=0) * (arrows[:, 1] - arrows[:, 0]), axis=-1)
+    moving = (bow != L.NONE["bow"]) & (np.linalg.norm(np.gradient(frog, axis=0), axis=-1) > 1e-4)
+    assert np.mean(travel[moving] > 0) > 0.95
+
+
+def test_layout_has_equal_aspect_and_holds_every_frame(clip):
+    fig = P.PreviewFigure(clip)
+    lo, hi = P.scene_limits(clip)
+    assert np.all(lo <= clip.joints.min(axis=(0, 1))) and np.all(hi >= clip.joints.max(axis=(0, 1)))
+    assert np.all(lo <= clip.bow.min(axis=(0, 1))) and np.all(hi >= clip.bow.max(axis=(0, 1)))
+    boxes = fig.panel_boxes()
+    for view, (h, v) in P.VIEWS.items():
+        x0, y0, x1, y1 = boxes[view]
+        m_per_px_h = (hi[h] - lo[h]) / (x1 - x0)
+        m_per_px_v = (hi[v] - lo[v]) / (y1 - y0)
+        assert m_per_px_h == pytest.approx(m_per_px_v, rel=0.02), view
+    # front and side share a scale, and no panel runs into the readout or the strip
+    assert boxes["front"][3] - boxes["front"][1] == pytest.approx(boxes["side"][3] - boxes["side"][1], abs=1)
+    assert boxes["top"][2] < boxes["readout"][0]
+    assert max(boxes[v][3] for v in P.VIEWS) < boxes["mel"][1] - 20  # room for the x labels
+
+
+def test_long_title_is_shortened_to_fit(tmp_path):
+    p = _write(tmp_path, name=np.str_("Sonata " * 40))
+    fig = P.PreviewFigure(P.load_clip(p))
+    title = fig.title
+    assert title.get_text().endswith("source test") and "\u2026" in title.get_text()
+    assert title.get_window_extent(fig.canvas.get_renderer()).x1 <= fig.size[0]
 
 
 def test_readout_names():
@@ -306,6 +344,20 @@ def test_mp4_has_video_and_audio_of_the_clip_length(clip, tmp_path):
     assert int(kinds["audio"]["sample_rate"]) == SR
     for k in ("video", "audio"):
         assert float(kinds[k]["duration"]) == pytest.approx(2.0, abs=0.2), k
+    # the sound is the file's own slice: the tone that starts at SILENT_S comes 0.1 s into the video
+    cmd = [P._ffmpeg(), "-v", "error", "-i", str(out), "-f", "f32le", "-ac", "1", "-ar", str(SR), "pipe:1"]
+    pcm = subprocess.run(cmd, capture_output=True, check=True).stdout
+    sound = np.frombuffer(pcm, dtype=np.float32)
+    onset = int(np.argmax(np.abs(sound) > 0.1)) / SR
+    assert onset == pytest.approx(SILENT_S - 0.4, abs=0.01)
+
+
+def test_ffmpeg_failure_is_reported_and_leaves_no_file(clip, tmp_path, monkeypatch):
+    monkeypatch.setattr(P, "_ffmpeg", lambda: "false")  # exits 1 at once, reading nothing
+    out = tmp_path / "broken.mp4"
+    with pytest.raises(P.PreviewError, match="ffmpeg failed writing"):
+        P.render_mp4(clip, out, duration=0.5, fps=10, scale=0.3, progress=False)
+    assert not out.exists()
 
 
 def test_main_writes_png_and_reports(npz_path, tmp_path, capsys):
