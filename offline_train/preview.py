@@ -66,7 +66,6 @@ from models.features import FMAX, FMIN, N_MELS
 FIG_W_IN, FIG_H_IN = 12.8, 7.2
 BASE_DPI = 100
 GIF_SCALE = 0.75  # GIFs are written at 960 × 540 px to stay small
-TITLE_H_IN = 0.5  # band for the title
 PANEL_TOP_IN = 0.8  # from the top of the figure to the top of the skeleton panels
 PANEL_H_IN = 4.0  # height of the skeleton panels
 PANEL_LEFT_IN = 0.6
@@ -139,7 +138,7 @@ BOW_POINTS = ("frog", "tip")
 
 # violin geometry (full size; scaled by the file's own nut–bridge distance)
 STRING_LENGTH_M = 0.328  # nut → bridge
-BODY_LENGTH_M = 0.356
+BODY_LENGTH_M = 0.356  # endpin end of the body → neck end: the last row of BODY_HALF_WIDTH_M
 MIN_TOP_OFFSET_M = 0.003  # bridge must stand this far off the endpin–nut line to give the top's plane
 # body outline: (distance from the bottom of the body, half width), metres
 BODY_HALF_WIDTH_M = np.array([
@@ -148,10 +147,10 @@ BODY_HALF_WIDTH_M = np.array([
     (0.218, 0.072), (0.225, 0.079), (0.250, 0.082), (0.280, 0.083), (0.305, 0.078), (0.328, 0.064),
     (0.345, 0.042), (0.353, 0.020), (0.356, 0.000),
 ])
+assert BODY_HALF_WIDTH_M[-1, 0] == BODY_LENGTH_M
 
 REQUIRED_KEYS = ("audio", "sr", "fps", "mel", "labels", "joints", "parents", "performer", "source")
 EXTENSIONS = (".png", ".gif", ".mp4")
-FINGER_NAMES = ("open", "index", "middle", "ring", "pinky")  # finger numbers 0..4 as violinists count
 ORDINALS = {1: "st", 2: "nd", 3: "rd"}
 
 
@@ -201,7 +200,7 @@ def _scalar(z, key: str, path: Path, kind: type):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or int(v) <= 0:
             raise PreviewError(f"{path}: '{key}' must be a positive integer, got {v!r}")
         return int(v)
-    return str(v)
+    return v.decode("utf-8", errors="replace") if isinstance(v, bytes) else str(v)
 
 
 def _array(z, key: str, path: Path, shape: tuple[int | None, ...], what: str) -> np.ndarray:
@@ -241,9 +240,9 @@ def load_clip(path: str | Path) -> Clip:
                                f"(expected {', '.join(REQUIRED_KEYS)})")
         try:
             return _validate(z, path)
-        except ValueError as e:  # object arrays need pickle; a corrupt member
-            if isinstance(e, PreviewError):
-                raise
+        except PreviewError:
+            raise
+        except (ValueError, OSError, zipfile.BadZipFile) as e:  # object arrays need pickle; a corrupt member
             raise PreviewError(f"{path}: cannot read ({e})") from e
 
 
@@ -484,7 +483,7 @@ def readout_values(codes: np.ndarray) -> dict[str, str]:
     out = {"bow": {"up": "\u2191 up", "down": "\u2193 down"}.get(nm["bow"], "\u2013 none"),
            "string": nm["string"] if nm["string"] != "none" else "\u2013 none"}
     f = int(codes[2])
-    out["finger"] = f"{f} {FINGER_NAMES[f]}" if f != L.NONE["finger"] else "\u2013 none"
+    out["finger"] = f"{f} {L.CLASSES['finger'][f]}" if f != L.NONE["finger"] else "\u2013 none"  # 0 = open
     p = int(codes[3])
     out["position"] = _ordinal(p + 1) if p != L.NONE["position"] else "\u2013 none"
     return out
@@ -606,10 +605,6 @@ class PreviewFigure:
                     "", xy=(0, 0), xytext=(0, 0), zorder=7,
                     arrowprops={"arrowstyle": "-|>,head_length=0.5,head_width=0.3", "color": BOW_ARROW_COLOUR,
                                 "linewidth": 2.0, "shrinkA": 0, "shrinkB": 0}))
-            missing = [k for k, a in (("violin", self.clip.violin), ("bow", self.clip.bow)) if a is None]
-            if missing and view == "front":
-                ax.text(0.02, 0.015, f"no {' or '.join(missing)} points in this file", transform=ax.transAxes,
-                        fontsize=8, color="#a00000", style="italic", ha="left", va="bottom")
             self.axes[view] = ax
             self._art[view] = art
 
@@ -637,10 +632,19 @@ class PreviewFigure:
             self._values[head] = self._anim_add(ax.text(0.46, y, "", fontsize=13 if head == "bow" else 12,
                                                         fontweight="bold", va="center"))
         handles = [Line2D([], [], color=c, linewidth=BONE_WIDTH_PT[n]) for n, c in BONE_COLOURS.items()]
-        handles += [Line2D([], [], color=VIOLIN_EDGE, linewidth=3.0), Line2D([], [], color=BOW_COLOUR),
-                    Line2D([], [], color=BOW_ARROW_COLOUR, marker=">", linewidth=1.5)]
-        names = [PART_LABELS[n] for n in BONE_COLOURS] + ["violin", "bow (frog \u25aa \u2192 tip)",
-                                                           "bow stroke direction"]
+        names = [PART_LABELS[n] for n in BONE_COLOURS]
+        if self.clip.violin is not None:
+            handles.append(Line2D([], [], color=VIOLIN_EDGE, linewidth=3.0))
+            names.append("violin")
+        if self.clip.bow is not None:
+            handles += [Line2D([], [], color=BOW_COLOUR),
+                        Line2D([], [], color=BOW_ARROW_COLOUR, marker=">", linewidth=1.5)]
+            names += ["bow (frog \u25aa \u2192 tip)", "bow stroke direction"]
+        missing = [k for k, a in (("violin", self.clip.violin), ("bow", self.clip.bow)) if a is None]
+        self.caption = None
+        if missing:  # say so rather than guess where the instrument is
+            self.caption = ax.text(0.0, 0.33, f"no {' or '.join(missing)} points in this file",
+                                   fontsize=9, color="#a00000", style="italic", va="center")
         ax.legend(handles, names, loc="lower left", bbox_to_anchor=(0.0, -0.02), fontsize=7.5, ncol=2,
                   frameon=False, handlelength=1.6, columnspacing=1.0)
         self.readout = ax

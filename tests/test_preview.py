@@ -315,8 +315,8 @@ def test_missing_violin_and_bow_are_captioned(tmp_path):
     p = _write(tmp_path, drop=("violin", "bow"))
     c = P.load_clip(p)
     fig = P.PreviewFigure(c)
-    texts = [t.get_text() for t in fig.axes["front"].texts]
-    assert any("no violin or bow" in t for t in texts)
+    assert fig.caption is not None and "no violin or bow points" in fig.caption.get_text()
+    assert P.PreviewFigure(P.load_clip(_write(tmp_path, "full.npz"))).caption is None
     img = fig.render(10, (0.0, 1.0))
     for view in P.VIEWS:
         assert _colour_pixels(img, fig.panel_boxes()[view], P.VIOLIN_FILL, tol=3) == 0
@@ -400,6 +400,12 @@ def test_missing_keys_are_named(tmp_path):
 def test_bad_layout(tmp_path, key, value, match):
     with pytest.raises(P.PreviewError, match=match):
         P.load_clip(_write(tmp_path, **{key: value}))
+
+
+def test_object_arrays_are_refused(tmp_path):
+    p = _write(tmp_path, performer=np.array([{"id": 1}], dtype=object))
+    with pytest.raises(P.PreviewError, match="cannot read"):
+        P.load_clip(p)
 
 
 def test_non_finite_joints_name_the_frame(tmp_path):
