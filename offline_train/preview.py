@@ -54,6 +54,7 @@ import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -267,7 +268,7 @@ def _validate(z, path: Path) -> Clip:
         raise PreviewError(f"{path}: 'parents' must be integers, got dtype {parents.dtype}")
     if parents.min() < -1 or parents.max() >= S.N_JOINTS or np.any(parents == np.arange(S.N_JOINTS)):
         raise PreviewError(f"{path}: 'parents' must be -1 (root) or another joint's index 0..74")
-    opt = {}
+    opt: dict[str, np.ndarray | None] = {}
     for key, pts, what in (("violin", VIOLIN_POINTS, "violin points"), ("bow", BOW_POINTS, "bow points")):
         if key in z.files:
             desc = f"{what} ({', '.join(pts)}) in metres (same T as labels)"
@@ -557,7 +558,7 @@ class PreviewFigure:
         from matplotlib.collections import LineCollection
         from matplotlib.patches import Polygon
 
-        self.axes: dict[str, object] = {}
+        self.axes: dict[str, Any] = {}  # view → matplotlib Axes
         self._art: dict[str, dict] = {}
         for view, (left, top, width, height) in panel_layout(self._lo, self._hi).items():
             h, v = VIEWS[view]
@@ -620,8 +621,8 @@ class PreviewFigure:
         ax.set_ylim(0, 1)
         self._time_text = self._anim_add(ax.text(0.0, 0.97, "", fontsize=12, fontweight="bold", va="top"))
         self._frame_text = self._anim_add(ax.text(0.0, 0.89, "", fontsize=8.5, color="#555555", va="top"))
-        self._values: dict[str, object] = {}
-        self._swatches: dict[str, object] = {}
+        self._values: dict[str, Any] = {}  # head → Text
+        self._swatches: dict[str, Any] = {}  # head → Rectangle
         for i, head in enumerate(L.HEADS):
             y = 0.75 - i * 0.105
             ax.text(0.0, y, head, fontsize=11, color="#444444", va="center")
@@ -737,12 +738,12 @@ class PreviewFigure:
             for name, bones in self._bones.items():
                 art[f"bones_{name}"].set_segments(np.stack([p2[bones[:, 0]], p2[bones[:, 1]]], axis=1))
             art["joints"].set_offsets(p2)
-            if self._outline is not None:
+            if self._outline is not None and clip.violin is not None:
                 vl = clip.violin[frame][:, (h, v)]  # scroll, nut, bridge, endpin
                 art["body"].set_xy(self._outline[frame][:, (h, v)])
                 art["violin"].set_data(vl[::-1, 0], vl[::-1, 1])
                 art["bridge"].set_data(vl[2:3, 0], vl[2:3, 1])
-            if clip.bow is not None:
+            if clip.bow is not None and self._arrows is not None:
                 frog, tip = clip.bow[frame][:, (h, v)]
                 art["bow"].set_data([frog[0], tip[0]], [frog[1], tip[1]])
                 art["frog"].set_data([frog[0]], [frog[1]])
@@ -838,15 +839,17 @@ def _pipe(cmd: list[str], frames: Iterator[np.ndarray], tmp: Path, out: Path) ->
     n, log = 0, tmp / "ffmpeg.log"
     with open(log, "wb") as err:
         proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)
+        stdin = proc.stdin
+        assert stdin is not None  # stdin=PIPE
         try:
             for img in frames:
-                proc.stdin.write(np.ascontiguousarray(img).tobytes())
+                stdin.write(np.ascontiguousarray(img).tobytes())
                 n += 1
         except BrokenPipeError:
             pass  # ffmpeg stopped reading: its exit status and log say why
         finally:
             with contextlib.suppress(BrokenPipeError):
-                proc.stdin.close()
+                stdin.close()
             rc = proc.wait()
     if rc != 0:
         msg = log.read_text(errors="replace").strip().splitlines()[-5:]
@@ -880,11 +883,12 @@ def render_gif(clip: Clip, out: str | Path, start: float = 0.0, duration: float 
         sheet = np.concatenate(list(_frames(fig, clip, samples, start, end, False, "palette")), axis=0)
         palette = Image.fromarray(sheet).quantize(GIF_COLOURS, method=Image.Quantize.MEDIANCUT,
                                                   dither=Image.Dither.NONE)
-        pal = np.array(palette.getpalette()[: GIF_COLOURS * 3], dtype=np.uint8).reshape(-1, 3)
-        rgba = np.zeros((256, 4), dtype=np.uint8)
-        rgba[: len(pal), :3], rgba[: len(pal), 3] = pal, 255  # entry 255 stays transparent
+        pal = np.array(palette.getpalette() or [255, 255, 255], dtype=np.uint8).reshape(-1, 3)[:GIF_COLOURS]
+        rgba = np.zeros((GIF_COLOURS + 1, 4), dtype=np.uint8)  # the last entry stays transparent
+        rgba[:GIF_COLOURS, :3] = pal[np.minimum(np.arange(GIF_COLOURS), len(pal) - 1)]  # pad: repeat the last
+        rgba[:GIF_COLOURS, 3] = 255
         pal_png = Path(tmp) / "palette.png"
-        Image.fromarray(rgba.reshape(16, 16, 4), "RGBA").save(pal_png)
+        Image.fromarray(rgba.reshape(16, 16, 4)).save(pal_png)  # ffmpeg reads a palette as 16 × 16 RGBA
         w, h = fig.size
         cmd = [_ffmpeg(), "-y", "-loglevel", "error", *_raw_input((w, h), fps), "-i", str(pal_png),
                "-lavfi", "[0:v][1:v]paletteuse=dither=none:diff_mode=rectangle", "-loop", "0",
@@ -955,11 +959,13 @@ def render(npz: str | Path, out: str | Path, *, frame: int | None = None, time: 
     if ext == ".png":
         f = frame_at(clip, time) if time is not None else frame
         return render_png(clip, out, f, scale or 1.0)
-    kw = {"start": start or 0.0, "duration": DEFAULT_DURATION_S if duration is None else duration,
-          "progress": progress}
+    start = 0.0 if start is None else start
+    duration = DEFAULT_DURATION_S if duration is None else duration
     if ext == ".gif":
-        return render_gif(clip, out, fps=fps or DEFAULT_GIF_FPS, scale=scale or GIF_SCALE, **kw)
-    return render_mp4(clip, out, fps=fps or DEFAULT_MP4_FPS, scale=scale or 1.0, **kw)
+        return render_gif(clip, out, start, duration, fps=fps or DEFAULT_GIF_FPS, scale=scale or GIF_SCALE,
+                          progress=progress)
+    return render_mp4(clip, out, start, duration, fps=fps or DEFAULT_MP4_FPS, scale=scale or 1.0,
+                      progress=progress)
 
 
 # --------------------------------------------------------------------------- CLI
