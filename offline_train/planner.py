@@ -77,13 +77,14 @@ _NEXT_DEGREE_ST = 23  # the degree after the 12th position's
 # lowest / highest index placement per position: one semitone low, one high where a whole tone follows
 INDEX_LOW_ST = INDEX_NOMINAL_ST - 1
 INDEX_HIGH_ST = INDEX_NOMINAL_ST + (np.diff(np.append(INDEX_NOMINAL_ST, _NEXT_DEGREE_ST)) == 2)
-# semitones from the index finger to finger f (1..4) → stretch cost in units of FingeringCosts.stretch
-FINGER_SPANS_ST: dict[int, dict[int, float]] = {
-    1: {0: 0.0},
-    2: {1: 0.0, 2: 0.0},
-    3: {2: 1.0, 3: 0.0, 4: 0.0},
-    4: {4: 0.5, 5: 0.0, 6: 1.0},
+# semitones from the index finger to finger f (1..4) → kind of hand shape: 0 normal, 1 contracted, 2 extended
+FINGER_SPANS_ST: dict[int, dict[int, int]] = {
+    1: {0: 0},
+    2: {1: 0, 2: 0},
+    3: {2: 1, 3: 0, 4: 0},
+    4: {4: 1, 5: 0, 6: 2},
 }
+NORMAL, CONTRACTED, EXTENDED = 0, 1, 2
 HARMONIC_NATURAL, HARMONIC_ARTIFICIAL = 1, 2  # Note.harmonic
 # natural harmonic sounding k semitones above the open string → semitones above it where a finger touches
 NATURAL_HARMONIC_TOUCH_ST = {12: (12,), 19: (7, 19), 24: (5, 24), 28: (4,), 31: (3,)}
@@ -104,34 +105,94 @@ LONG_STROKE_BEATS = 2.0  # a stroke this long ends with the bow at its tip or fr
 PLANNED_FIELDS = ("string", "position", "finger", "bow", "slurred")
 
 
+UNARY_FEATURES = (
+    "position",  # position code (0 = 1st): higher positions cost more
+    "even_position",  # 1 in the 2nd, 4th, … positions, which players use less than the odd ones
+    "index_off",  # semitones the index finger sits off its nominal place (a low or high 1)
+    "contraction",  # ring 2 or pinky 4 semitones above the index
+    "extension",  # pinky 6 semitones above the index
+    "open_string",
+    "open_long",  # an open string on a long note (players vibrate long notes)
+    "pinky",
+    "position_long",  # position code on a long note
+    "e_string_long",  # the E string on a long note (its brilliance)
+    "string_e", "string_d", "string_g",  # the colour of a string, against the A string
+)
+TRANSITION_FEATURES = (
+    "shift",  # any change of hand position
+    "shift_travel",  # semitones of hand travel
+    "shift_free",  # a shift next to an open string (the hand is free)
+    "shift_rest",  # a shift across a rest
+    "shift_fast",  # a shift out of a note shorter than FAST_NOTE_S
+    "shift_contrary",  # a shift against the direction of the melody
+    "crossing",  # to another string
+    "crossing_legato",  # seconds between the onsets of a crossing (up to LEGATO_CAP_S)
+    "crossing_skip",  # strings skipped beyond the adjacent one
+    "finger_order",  # same string, one position: pitch up, finger down (or the reverse)
+    "finger_order_cross",  # the same across strings, by semitones above the nut
+    "finger_slide",  # the same finger on a new pitch, same string and position
+    "finger_hop",  # the same finger on another semitone of another string
+    "substitution",  # a repeated pitch with another finger
+)
+
+
 @dataclass(frozen=True)
 class FingeringCosts:
-    """Weights of the fingering search, in arbitrary cost units (lower is preferred).
+    """Weights of the fingering search: cost = weights · features (lower is preferred).
 
-    The defaults are calibrated on TNUA (10 violinists × 12 pieces) and checked on
-    YTVF, see ``tests/test_planner.py``.
+    One field per name of :data:`UNARY_FEATURES` and :data:`TRANSITION_FEATURES`;
+    a negative weight is a preference. The defaults were set by hand and refined
+    by a coordinate search on the TNUA annotations of violinists 1, 4 and 7
+    (12 pieces each); YTVF is kept apart to measure them (``tests/test_planner.py``).
     """
 
-    position: float = 0.35  # per position above the 1st
-    even_position: float = 0.25  # 2nd, 4th, … positions are used less than odd ones
-    stretch: float = 0.6  # per semitone the index sits off its nominal place, and per span unit
-    open_string: float = 0.3  # any open string
-    open_long: float = 1.5  # extra for an open string on a long note (no vibrato)
-    pinky: float = 0.2  # the weakest finger
-    shift: float = 1.6  # any change of hand position
-    shift_per_st: float = 0.2  # per semitone of hand travel
-    shift_free_factor: float = 0.35  # shift next to an open string (the hand is free)
-    shift_rest_factor: float = 0.4  # shift across a rest
-    shift_contrary: float = 1.0  # shift against the direction of the melody
-    shift_fast: float = 0.5  # extra fraction for a shift out of a note shorter than FAST_NOTE_S
-    crossing: float = 0.5  # to an adjacent string
-    crossing_legato: float = 0.5  # extra fraction per second between the onsets (cantabile stays on a string)
-    crossing_skip: float = 1.5  # per string skipped beyond the adjacent one
-    finger_order: float = 3.0  # same string, one position: pitch up, finger down (or vice versa)
-    finger_order_cross: float = 1.0  # the same across strings, by semitones above the nut
-    finger_slide: float = 0.6  # the same finger on a new pitch, same string and position
-    finger_hop: float = 0.3  # the same finger on a different semitone of another string
-    substitution: float = 0.4  # a repeated pitch with another finger
+    position: float = 0.35
+    even_position: float = 0.25
+    index_off: float = 0.7
+    contraction: float = 0.7
+    extension: float = 0.7
+    open_string: float = 0.0
+    open_long: float = 1.5
+    pinky: float = 0.3
+    position_long: float = 0.0
+    e_string_long: float = 0.0
+    string_e: float = 0.0
+    string_d: float = 0.0
+    string_g: float = 0.0
+    shift: float = 1.2
+    shift_travel: float = 0.15
+    shift_free: float = -0.8
+    shift_rest: float = -0.7
+    shift_fast: float = 0.6
+    shift_contrary: float = 1.0
+    crossing: float = 0.5
+    crossing_legato: float = 0.25
+    crossing_skip: float = 0.5
+    finger_order: float = 3.0
+    finger_order_cross: float = 1.0
+    finger_slide: float = 0.6
+    finger_hop: float = 0.3
+    substitution: float = 0.4
+
+    def unary_weights(self) -> np.ndarray:
+        """(len(UNARY_FEATURES),) float64."""
+        return np.array([getattr(self, n) for n in UNARY_FEATURES], dtype=np.float64)
+
+    def transition_weights(self) -> np.ndarray:
+        """(len(TRANSITION_FEATURES),) float64."""
+        return np.array([getattr(self, n) for n in TRANSITION_FEATURES], dtype=np.float64)
+
+    @classmethod
+    def from_weights(cls, unary: np.ndarray, transition: np.ndarray) -> FingeringCosts:
+        """Build from weight vectors in the order of the feature name tuples."""
+        if len(unary) != len(UNARY_FEATURES) or len(transition) != len(TRANSITION_FEATURES):
+            raise PieceError(
+                f"expected {len(UNARY_FEATURES)} unary and {len(TRANSITION_FEATURES)} transition weights, "
+                f"got {len(unary)} and {len(transition)}"
+            )
+        vals = dict(zip(UNARY_FEATURES, (float(v) for v in unary), strict=True))
+        vals.update(zip(TRANSITION_FEATURES, (float(v) for v in transition), strict=True))
+        return cls(**vals)
 
 
 @dataclass(frozen=True)
@@ -156,32 +217,55 @@ def _check_pitch(pitch) -> int:
     return int(pitch)
 
 
+_U = {n: i for i, n in enumerate(UNARY_FEATURES)}
+_T = {n: i for i, n in enumerate(TRANSITION_FEATURES)}
+_STRING_FEATURE = {L.E: _U["string_e"], L.D: _U["string_d"], L.G: _U["string_g"]}
+
+
+def _base_features(s: int, p: int, f: int, index_off: int, shape: int) -> np.ndarray:
+    """Unary features of one placement that do not depend on the note's length."""
+    u = np.zeros(len(UNARY_FEATURES))
+    u[_U["position"]] = p
+    u[_U["even_position"]] = p % 2 == 1
+    u[_U["index_off"]] = index_off
+    u[_U["contraction"]] = shape == CONTRACTED
+    u[_U["extension"]] = shape == EXTENDED
+    u[_U["open_string"]] = f == L.OPEN
+    u[_U["pinky"]] = f == 4
+    if s in _STRING_FEATURE:
+        u[_STRING_FEATURE[s]] = 1.0
+    return u
+
+
 @lru_cache(maxsize=256)
-def _candidates(pitch: int, costs: FingeringCosts) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 3) int64 (string, position, finger) and (K,) float64 unary costs; open strings excluded."""
+def _candidates(pitch: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stopped placements of a pitch: (K, 3) int64 (string, position, finger), (K, NU) float64 features.
+
+    Of the index placements and spans that reach the pitch, the one with the
+    least strain (index offset + contraction/extension) describes the placement.
+    """
     rows: list[tuple[int, int, int]] = []
-    cost: list[float] = []
+    feats: list[np.ndarray] = []
     for s in range(N_STRINGS):
         o = pitch - int(OPEN_MIDI[s])
         if o < 1:
             continue
         for p in range(L.N_POSITIONS):
             for f, spans in FINGER_SPANS_ST.items():
-                best = np.inf
-                for d, span_cost in spans.items():
+                best: tuple[int, int, int] | None = None  # (strain, index offset, shape)
+                for d, shape in spans.items():
                     b = o - d
                     if INDEX_LOW_ST[p] <= b <= INDEX_HIGH_ST[p]:
-                        best = min(best, abs(b - int(INDEX_NOMINAL_ST[p])) + span_cost)
-                if np.isfinite(best):
+                        off = abs(b - int(INDEX_NOMINAL_ST[p]))
+                        cand = (off + (shape != NORMAL), off, shape)
+                        best = cand if best is None or cand < best else best
+                if best is not None:
                     rows.append((s, p, f))
-                    cost.append(
-                        costs.stretch * best + _position_cost(p, costs) + (costs.pinky if f == 4 else 0.0)
-                    )
-    return np.array(rows, dtype=np.int64).reshape(-1, 3), np.array(cost, dtype=np.float64)
-
-
-def _position_cost(p: int, costs: FingeringCosts) -> float:
-    return costs.position * p + (costs.even_position if p % 2 == 1 else 0.0)
+                    feats.append(_base_features(s, p, f, best[1], best[2]))
+    return (
+        np.array(rows, dtype=np.int64).reshape(-1, 3),
+        np.array(feats, dtype=np.float64).reshape(-1, len(UNARY_FEATURES)),
+    )
 
 
 def fingering_candidates(pitch: int) -> list[tuple[int, int, int]]:
@@ -193,7 +277,7 @@ def fingering_candidates(pitch: int) -> list[tuple[int, int, int]]:
     pitch is outside the violin (below open G or above the top of the E string).
     """
     pitch = _check_pitch(pitch)
-    stopped, _ = _candidates(pitch, DEFAULT_FINGERING)
+    stopped, _ = _candidates(pitch)
     out = [tuple(int(v) for v in r) for r in stopped]
     for s in range(N_STRINGS):
         if pitch == OPEN_MIDI[s]:
@@ -219,7 +303,8 @@ def lowest_position_fingering(pitch: int) -> tuple[int, int, int]:
             return s, 0, L.OPEN
         if o in first_pos:
             return s, 0, first_pos[o]
-    rows, cost = _candidates(pitch, DEFAULT_FINGERING)
+    rows, feats = _candidates(pitch)
+    cost = feats @ DEFAULT_FINGERING.unary_weights()
     on_e = rows[:, 0] == L.E
     if not on_e.any():
         raise PieceError(
@@ -232,48 +317,53 @@ def lowest_position_fingering(pitch: int) -> tuple[int, int, int]:
 
 
 @lru_cache(maxsize=1024)
-def _sounding_candidates(
-    pitch: int, harmonic: int, long_note: bool, costs: FingeringCosts
-) -> tuple[np.ndarray, np.ndarray]:
-    """Every candidate of a sounding pitch, open strings included: (K, 3) int64, (K,) float64.
+def _sounding_candidates(pitch: int, harmonic: int, long_note: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Every placement of a sounding pitch, open strings included: (K, 3) int64, (K, NU) float64.
 
     Harmonics are placed where the hand touches the string: a natural harmonic
-    ``k`` semitones above an open string at one of :data:`NATURAL_HARMONIC_TOUCH_ST`;
-    an artificial one (index stops, pinky touches a fourth higher, sounding two
-    octaves above the stop) as the pinky note a fourth above the stop.
+    ``k`` semitones above an open string at one of :data:`NATURAL_HARMONIC_TOUCH_ST`
+    (ring or pinky); an artificial one (index stops, pinky touches a fourth
+    higher, sounding two octaves above the stop) as the pinky note a fourth
+    above the stop.
     """
     rows: list[np.ndarray] = []
-    cost: list[np.ndarray] = []
+    feats: list[np.ndarray] = []
     if harmonic == HARMONIC_NATURAL:
         for s in range(N_STRINGS):
             for touch in NATURAL_HARMONIC_TOUCH_ST.get(pitch - int(OPEN_MIDI[s]), ()):
-                c, u = _candidates(int(OPEN_MIDI[s]) + touch, costs)
-                m = (c[:, 0] == s) & (c[:, 2] >= 3)  # ring or pinky touch the node
+                c, u = _candidates(int(OPEN_MIDI[s]) + touch)
+                m = (c[:, 0] == s) & (c[:, 2] >= 3)
                 rows.append(c[m])
-                cost.append(u[m])
+                feats.append(u[m])
     elif harmonic == HARMONIC_ARTIFICIAL:
-        c, u = _candidates(pitch - ARTIFICIAL_HARMONIC_ST + ARTIFICIAL_TOUCH_ST, costs)
+        c, u = _candidates(pitch - ARTIFICIAL_HARMONIC_ST + ARTIFICIAL_TOUCH_ST)
         m = c[:, 2] == 4
         rows.append(c[m])
-        cost.append(u[m])
+        feats.append(u[m])
     else:
-        c, u = _candidates(pitch, costs)
+        c, u = _candidates(pitch)
         rows.append(c)
-        cost.append(u)
-        ps = np.arange(L.N_POSITIONS)
+        feats.append(u)
         for s in range(N_STRINGS):
             if pitch == OPEN_MIDI[s]:
-                rows.append(np.stack([np.full(L.N_POSITIONS, s), ps, np.zeros(L.N_POSITIONS, int)], axis=1))
-                extra = costs.open_string + (costs.open_long if long_note else 0.0)
-                cost.append(np.array([_position_cost(int(p), costs) for p in ps]) + extra)
-    cand = np.concatenate(rows).astype(np.int64).reshape(-1, 3) if rows else np.zeros((0, 3), np.int64)
-    ucost = np.concatenate(cost) if cost else np.zeros(0)
+                rows.append(np.array([(s, p, L.OPEN) for p in range(L.N_POSITIONS)]))
+                feats.append(
+                    np.stack([_base_features(s, p, L.OPEN, 0, NORMAL) for p in range(L.N_POSITIONS)])
+                )
+    if not rows:
+        return np.zeros((0, 3), np.int64), np.zeros((0, len(UNARY_FEATURES)))
+    cand = np.concatenate(rows).astype(np.int64).reshape(-1, 3)
+    feat = np.concatenate(feats).reshape(-1, len(UNARY_FEATURES)).copy()
+    if long_note:
+        feat[:, _U["open_long"]] = cand[:, 2] == L.OPEN
+        feat[:, _U["position_long"]] = cand[:, 1]
+        feat[:, _U["e_string_long"]] = cand[:, 0] == L.E
     cand, idx = np.unique(cand, axis=0, return_index=True)
-    return cand, ucost[idx]
+    return cand, feat[idx]
 
 
-def _note_candidates(note: Note, duration_s: float, costs: FingeringCosts) -> tuple[np.ndarray, np.ndarray]:
-    """Candidates of one note with the annotated fields applied: (K, 3) int64, (K,) float64.
+def _note_candidates(note: Note, duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Placements of one note with the annotated fields applied: (K, 3) int64, (K, NU) float64.
 
     Annotated fields filter the candidates; when no candidate agrees with all of
     them, those agreeing with the most are kept, with the annotated values put in.
@@ -281,19 +371,22 @@ def _note_candidates(note: Note, duration_s: float, costs: FingeringCosts) -> tu
     """
     given = [(i, v) for i, v in enumerate((note.string, note.position, note.finger)) if v is not None]
     if len(given) == 3:  # fully annotated: that is the fingering, whatever the model says
-        return np.array([[note.string, note.position, note.finger]], dtype=np.int64), np.zeros(1)
-    cand, ucost = _sounding_candidates(note.pitch, note.harmonic, duration_s >= LONG_NOTE_S, costs)
+        return (
+            np.array([[note.string, note.position, note.finger]], dtype=np.int64),
+            np.zeros((1, len(UNARY_FEATURES))),
+        )
+    cand, feat = _sounding_candidates(note.pitch, note.harmonic, duration_s >= LONG_NOTE_S)
     if not given or cand.size == 0:
-        return cand, ucost
+        return cand, feat
     mismatch = np.zeros(len(cand), dtype=int)
     for i, v in given:
         mismatch += cand[:, i] != v
     keep = mismatch == mismatch.min()
-    cand, ucost = cand[keep].copy(), ucost[keep]
+    cand, feat = cand[keep].copy(), feat[keep]
     for i, v in given:
         cand[:, i] = v
     cand, idx = np.unique(cand, axis=0, return_index=True)
-    return cand, ucost[idx]
+    return cand, feat[idx]
 
 
 # ----------------------------------------------------------------- events ---
@@ -306,7 +399,7 @@ class _Event:
     end: float
     top_pitch: int
     cands: np.ndarray  # (K, n_notes, 3) int64 (string, position, finger) per chord note
-    unary: np.ndarray  # (K,) float64
+    feats: np.ndarray  # (K, NU) float64 unary features, summed over the chord's notes
 
 
 def _group_onsets(notes: list[Note]) -> list[list[int]]:
@@ -330,12 +423,12 @@ def _chord_candidates(
     all stopped notes in one hand position (open strings take that position),
     and stopped fingers ordered like their semitones above the nut (one finger
     may stop two strings at one place: a fifth). Returns (K, n, 3) int64
-    (string, position, finger per note) and (K,) float64 summed unary costs;
-    K = 0 when no placement is playable.
+    (string, position, finger per note) and (K, NU) float64 summed unary
+    features; K = 0 when no placement is playable.
     """
     n = len(per_note)
     out_c: list[np.ndarray] = []
-    out_u: list[float] = []
+    out_u: list[np.ndarray] = []
     for s_low in range(N_STRINGS - 1, n - 2, -1):  # string of the lowest note
         strings = [s_low - k for k in range(n)]
         per = []
@@ -356,10 +449,10 @@ def _chord_candidates(
                 if not _fingers_consistent(combo, pitches):
                     continue
                 out_c.append(combo)
-                out_u.append(sum(float(sel[k][1][j]) for k, j in enumerate(combo_idx)))
+                out_u.append(np.sum([sel[k][1][j] for k, j in enumerate(combo_idx)], axis=0))
     if not out_c:
-        return np.zeros((0, n, 3), dtype=np.int64), np.zeros(0)
-    return np.stack(out_c).astype(np.int64), np.asarray(out_u)
+        return np.zeros((0, n, 3), dtype=np.int64), np.zeros((0, len(UNARY_FEATURES)))
+    return np.stack(out_c).astype(np.int64), np.stack(out_u)
 
 
 def _fingers_consistent(combo: np.ndarray, pitches: list[int]) -> bool:
@@ -383,7 +476,7 @@ def double_stop_playable(pitches: list[int]) -> bool:
     per = []
     for p in ps:
         note = Note(pitch=p, onset=0.0, duration=1.0)
-        per.append(_note_candidates(note, 0.0, DEFAULT_FINGERING))
+        per.append(_note_candidates(note, 0.0))
     if any(len(c) == 0 for c, _ in per):
         return False
     return len(_chord_candidates(per, ps)[0]) > 0
@@ -393,7 +486,7 @@ def _beats_to_s(piece: Piece) -> float:
     return 60.0 / (piece.tempo_bpm or DEFAULT_TEMPO_BPM)
 
 
-def _events(piece: Piece, costs: FingeringCosts) -> list[_Event]:
+def _events(piece: Piece) -> list[_Event]:
     """DP steps of a piece. A chord that no adjacent-string placement can hold (a
     rolled chord, or two voices on one onset) is planned as an arpeggio, one step
     per note from low to high."""
@@ -404,7 +497,7 @@ def _events(piece: Piece, costs: FingeringCosts) -> list[_Event]:
         per_note = []
         for i in g:
             n = notes[i]
-            c, u = _note_candidates(n, n.duration * spb, costs)
+            c, u = _note_candidates(n, n.duration * spb)
             if len(c) == 0:
                 raise PieceError(
                     f"{piece.name}: {n.where or f'note {i}'}: pitch {n.pitch} cannot be played on a violin "
@@ -413,16 +506,16 @@ def _events(piece: Piece, costs: FingeringCosts) -> list[_Event]:
             per_note.append((c, u))
         cands = np.zeros((0, len(g), 3), dtype=np.int64)
         if 2 <= len(g) <= MAX_CHORD_NOTES:
-            cands, unary = _chord_candidates(per_note, [notes[i].pitch for i in g])
+            cands, feats = _chord_candidates(per_note, [notes[i].pitch for i in g])
         if len(cands):
-            steps = [(g, cands, unary)]
+            steps = [(g, cands, feats)]
         else:
             steps = [([i], c[:, None, :], u) for i, (c, u) in zip(g, per_note, strict=True)]
-        for idx, cands, unary in steps:
+        for idx, cands, feats in steps:
             events.append(
                 _Event(
                     idx=idx, onset=notes[idx[0]].onset, end=max(notes[i].end for i in idx),
-                    top_pitch=notes[idx[-1]].pitch, cands=cands, unary=unary,
+                    top_pitch=notes[idx[-1]].pitch, cands=cands, feats=feats,
                 )
             )
     return events
@@ -452,45 +545,45 @@ def _state_arrays(ev: _Event) -> _StateArrays:
     )
 
 
-def _transition(
-    a: _StateArrays, b: _StateArrays, dpitch: int, rest: bool, ioi_s: float, costs: FingeringCosts
+def _transition_features(
+    a: _StateArrays, b: _StateArrays, dpitch: int, rest: bool, ioi_s: float
 ) -> np.ndarray:
-    """(Ka, Kb) cost of moving from each state of one step to the next, ``ioi_s`` seconds later."""
+    """(Ka, Kb, NT) float64 features of moving from each state of a step to each of the next.
+
+    ``dpitch``: semitones between the top notes; ``rest``: a rest lies between
+    the steps; ``ioi_s``: seconds between their onsets.
+    """
+    ka, kb = len(a.pos), len(b.pos)
+    out = np.zeros((ka, kb, len(TRANSITION_FEATURES)))
     dpos = b.pos[None, :] - a.pos[:, None]
     shifting = dpos != 0
-    travel = np.abs(b.nominal[None, :] - a.nominal[:, None])
-    factor = np.where(a.all_open[:, None] | b.all_open[None, :], costs.shift_free_factor, 1.0)
-    if rest:
-        factor = factor * costs.shift_rest_factor
-    if ioi_s < FAST_NOTE_S:
-        factor = factor * (1.0 + costs.shift_fast)
-    cost = np.where(shifting, (costs.shift + costs.shift_per_st * travel) * factor, 0.0)
+    out[..., _T["shift"]] = shifting
+    out[..., _T["shift_travel"]] = shifting * np.abs(b.nominal[None, :] - a.nominal[:, None])
+    out[..., _T["shift_free"]] = shifting & (a.all_open[:, None] | b.all_open[None, :])
+    out[..., _T["shift_rest"]] = shifting & rest
+    out[..., _T["shift_fast"]] = shifting & (ioi_s < FAST_NOTE_S)
     if dpitch != 0:
-        cost = cost + costs.shift_contrary * (np.sign(dpos) * np.sign(dpitch) < 0)
+        out[..., _T["shift_contrary"]] = np.sign(dpos) * np.sign(dpitch) < 0
     # string crossing: distance between the string ranges of the two steps
     gap = np.maximum(0, np.maximum(b.s_lo[None, :] - a.s_hi[:, None], a.s_lo[:, None] - b.s_hi[None, :]))
-    crossing = costs.crossing * (1.0 + costs.crossing_legato * min(ioi_s, LEGATO_CAP_S))
-    cost = cost + crossing * (gap >= 1) + costs.crossing_skip * np.maximum(gap - 1, 0)
+    crossing = gap >= 1
+    out[..., _T["crossing"]] = crossing
+    out[..., _T["crossing_legato"]] = crossing * min(ioi_s, LEGATO_CAP_S)
+    out[..., _T["crossing_skip"]] = np.maximum(gap - 1, 0)
     # finger logic inside one position, both steps stopped
     stopped = (a.top_f[:, None] != L.OPEN) & (b.top_f[None, :] != L.OPEN) & ~shifting
+    same_s = stopped & (a.top_s[:, None] == b.top_s[None, :])
+    other_s = stopped & ~same_s
     df = b.top_f[None, :] - a.top_f[:, None]
-    same_s = a.top_s[:, None] == b.top_s[None, :]
-    if dpitch != 0:
-        wrong = np.sign(df) * np.sign(dpitch) < 0
-        slide = df == 0
-    else:
-        wrong = np.zeros_like(df, dtype=bool)
-        slide = np.zeros_like(df, dtype=bool)
     dnut = b.top_nut[None, :] - a.top_nut[:, None]
-    wrong_x = np.sign(dnut) * np.sign(df) < 0
-    hop = (df == 0) & (dnut != 0)
-    substitute = (dpitch == 0) & (df != 0)
-    finger = np.where(
-        same_s,
-        costs.finger_order * wrong + costs.finger_slide * slide + costs.substitution * substitute,
-        costs.finger_order_cross * wrong_x + costs.finger_hop * hop,
-    )
-    return cost + np.where(stopped, finger, 0.0)
+    if dpitch != 0:
+        out[..., _T["finger_order"]] = same_s & (np.sign(df) * np.sign(dpitch) < 0)
+        out[..., _T["finger_slide"]] = same_s & (df == 0)
+    else:
+        out[..., _T["substitution"]] = same_s & (df != 0)
+    out[..., _T["finger_order_cross"]] = other_s & (np.sign(dnut) * np.sign(df) < 0)
+    out[..., _T["finger_hop"]] = other_s & (df == 0) & (dnut != 0)
+    return out
 
 
 def _viterbi(unaries: list[np.ndarray], transitions) -> list[int]:
@@ -508,21 +601,36 @@ def _viterbi(unaries: list[np.ndarray], transitions) -> list[int]:
     return path[::-1]
 
 
+class _Lattice:
+    """The fingering search space of a piece: steps, their candidates and features."""
+
+    def __init__(self, piece: Piece):
+        self.events = _events(piece)
+        self.states = [_state_arrays(ev) for ev in self.events]
+        self.spb = _beats_to_s(piece)
+
+    def transition_features(self, k: int) -> np.ndarray:
+        """(K_{k-1}, K_k, NT) features into step k."""
+        prev, cur = self.events[k - 1], self.events[k]
+        rest = cur.onset - prev.end >= REST_MIN_BEATS
+        ioi_s = (cur.onset - prev.onset) * self.spb
+        return _transition_features(self.states[k - 1], self.states[k], cur.top_pitch - prev.top_pitch,
+                                    rest, ioi_s)
+
+    def decode(self, costs: FingeringCosts, lo: int = 0, hi: int | None = None) -> list[int]:
+        """Cheapest candidate index per step of steps lo..hi-1."""
+        hi = len(self.events) if hi is None else hi
+        wu, wt = costs.unary_weights(), costs.transition_weights()
+        unaries = [ev.feats @ wu for ev in self.events[lo:hi]]
+        return _viterbi(unaries, lambda k: self.transition_features(lo + k) @ wt)
+
+
 def _plan_fingering(piece: Piece, costs: FingeringCosts) -> list[tuple[int, int, int]]:
     """(string, position, finger) for every note of ``piece``, in note order."""
-    events = _events(piece, costs)
-    states = [_state_arrays(ev) for ev in events]
-    spb = _beats_to_s(piece)
-
-    def trans(k: int) -> np.ndarray:
-        prev, cur = events[k - 1], events[k]
-        rest = cur.onset - prev.end >= REST_MIN_BEATS
-        ioi_s = (cur.onset - prev.onset) * spb
-        return _transition(states[k - 1], states[k], cur.top_pitch - prev.top_pitch, rest, ioi_s, costs)
-
-    path = _viterbi([ev.unary for ev in events], trans)
+    lattice = _Lattice(piece)
+    path = lattice.decode(costs)
     out: list[tuple[int, int, int]] = [(0, 0, 0)] * len(piece.notes)
-    for ev, k in zip(events, path, strict=True):
+    for ev, k in zip(lattice.events, path, strict=True):
         for j, i in enumerate(ev.idx):
             s, p, f = (int(v) for v in ev.cands[k, j])
             out[i] = (s, p, f)
