@@ -150,8 +150,10 @@ def read_tnua(path: Path, *, strict: bool = False) -> Piece:
     naming file and row), ``double_stops``, ``bars``, ``common_bar_beats``,
     ``bar_lengths`` (0-based bar index → beats), ``bar_length_counts``,
     ``meter_runs``, ``pickup_bar_beats``, ``total_beats``, ``rows``.
-    ``strict``: raise :class:`PieceError` for a row whose pitch cannot be
-    played as annotated instead of repairing it.
+    ``strict``: raise :class:`PieceError` for a row whose annotated string
+    cannot sound its pitch (below the open string, or an "open" note off the
+    open pitch) instead of repairing it — most real files have such rows,
+    so the default repairs.
     """
     path = Path(path)
     piece_name, annotator = _parse_name(path)

@@ -155,11 +155,11 @@ def check_fingering(pitch: int, string: int | None, position: int | None, finger
 
     - agrees (or nothing to compare): unchanged;
     - the string cannot sound the pitch (below its open pitch, or "open" but
-      not the open pitch) or the stop is a string away from the pitch, and
-      exactly one string fits the position and finger: that string, repaired;
-    - the string cannot sound the pitch and no string fits: all three
-      ``None`` (the planner decides), repaired — or, with ``strict``, a
-      :class:`PieceError`;
+      not the open pitch): with ``strict`` a :class:`PieceError`; else, when
+      exactly one string fits the position and finger, that string, and when
+      none fits, all three ``None`` (the planner decides) — both recorded;
+    - the stop is a string away from the pitch and exactly one string fits:
+      that string, recorded;
     - otherwise (playable, the stop a little off): unchanged.
     Harmonics (sounding pitch ≠ stop) are checked against the open pitch only.
     """
@@ -183,15 +183,15 @@ def check_fingering(pitch: int, string: int | None, position: int | None, finger
         impossible = pitch < open_pitch or finger == L.OPEN
         slipped = (finger is not None and position is not None and finger != L.OPEN
                    and abs(pitch - open_pitch - stop_offset(position, finger)) >= STRING_SLIP_SEMITONES)
-    fits = [] if harmonic else [s for s in STRING_NAMES if s != string and _fits(pitch, s, position, finger)]
     what = (f"pitch {pitch} on the {STRING_NAMES[string]} string with position {_pos_name(position)} "
             f"finger {finger}")
+    if impossible and strict:
+        raise PieceError(f"{where}: {what} cannot be played (open string {open_pitch})")
+    fits = [] if harmonic else [s for s in STRING_NAMES if s != string and _fits(pitch, s, position, finger)]
     if len(fits) == 1 and (impossible or slipped):
         repairs.append(f"{where}: {what} → {STRING_NAMES[fits[0]]} string")
         return fits[0], position, finger
     if impossible:
-        if strict:
-            raise PieceError(f"{where}: {what} cannot be played (open string {open_pitch})")
         repairs.append(f"{where}: {what} cannot be played → string, position, finger left to the planner")
         return None, None, None
     return string, position, finger
@@ -263,8 +263,10 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
 
     1. the common length C is the most frequent length of *full* bars — bars
        that start on the downbeat, are filled without a gap by ≥ 2 onsets and
-       are followed by a bar that starts on its downbeat — rounded up to the
-       eighth-note grid (ties: the longer); the grid is 1 beat when C is whole;
+       are followed by a bar that starts on its downbeat — measured to the end
+       of the notes that start last (a note held from earlier may ring on) and
+       rounded up to the eighth-note grid (ties: the longer); the grid is 1
+       beat when C is whole;
     2. a bar *needs* more than C when a note starts at or after C, or when a
        note would otherwise still sound when the next bar's first note on the
        same string begins (a note tied over the barline may end in the next
@@ -295,6 +297,7 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         gaps = s[1:] > reach[:-1] + TIME_TOL_BEATS
         st[b] = {
             "first": float(s[0]), "onset_max": float(s[-1]), "end_max": float(reach[-1]),
+            "last_end": float(e[s >= s[-1] - TIME_TOL_BEATS].max()),  # end of the notes that start last
             "n_onsets": len(np.unique(np.round(s / TIME_TOL_BEATS))),
             "contiguous": not bool(gaps.any()),
             "downbeat": abs(float(s[0])) <= TIME_TOL_BEATS,
@@ -306,7 +309,7 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         return (x["downbeat"] and x["contiguous"] and x["n_onsets"] >= 2
                 and b + 1 in st and st[b + 1]["downbeat"])
 
-    common = _mode(_round_up(st[b]["end_max"], METER_GRID_BEATS) for b in nums if full(b))
+    common = _mode(_round_up(st[b]["last_end"], METER_GRID_BEATS) for b in nums if full(b))
     if common is None:
         common = _mode(_round_up(st[b]["end_max"], METER_GRID_BEATS) for b in nums)
     common = max(float(common), METER_GRID_BEATS)
@@ -328,7 +331,7 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         if nb is not None:
             n = max(n, _tie_room_needed(x, st[nb], common * (nb - b - 1), common, grid))
         need[b] = n
-        exact_common[b] = full(b) and abs(x["end_max"] - common) <= TIME_TOL_BEATS and n <= common
+        exact_common[b] = full(b) and abs(x["last_end"] - common) <= TIME_TOL_BEATS and n <= common
     # sections: runs of bars between full bars of exactly C; a meter needed by enough of a section's bars
     # (exactly) is that section's meter
     lengths = layout.lengths
@@ -350,7 +353,8 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
     def ends_on_grid(b: int) -> float | None:
         x = st[b]
         f = _round_up(x["end_max"], grid)
-        return f if abs(x["end_max"] - f) <= TIME_TOL_BEATS and f < common and x["onset_max"] < f else None
+        exact = abs(x["end_max"] - f) <= TIME_TOL_BEATS and abs(x["last_end"] - f) <= TIME_TOL_BEATS
+        return f if exact and f < common and x["onset_max"] < f else None
 
     run: list[int] = []
     for b in [*nums, None]:
@@ -563,7 +567,9 @@ def read_ytvf(path: Path, *, strict: bool = False) -> Piece:
     ``common_bar_beats``, ``bar_lengths`` (bar number → beats, missing bars
     included), ``bar_length_counts``, ``meter_runs``, ``pickup_bar_beats``,
     ``total_beats``, ``rows``. ``strict``: raise :class:`PieceError` for a
-    row whose pitch cannot be played as annotated instead of repairing it.
+    row whose annotated string cannot sound its pitch (below the open
+    string, or an "open" note off the open pitch) instead of repairing it —
+    the real files have such rows, so the default repairs.
     """
     path = Path(path)
     repairs: list[str] = []

@@ -1,0 +1,231 @@
+"""TNUA reader: every real file, agreement between the ten annotators, and synthetic files."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models import labels as L
+from offline_train.readers import list_tnua, read_tnua, tnua_piece_groups
+from offline_train.readers.tnua import COLUMNS
+from offline_train.readers.ytvf import STANDARD_METERS_BEATS, TIME_TOL_BEATS
+from offline_train.score import Piece, PieceError
+
+TNUA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tnua"
+HEADER = ",".join(COLUMNS)
+PIECES = ("bach2", "beeth1", "beeth2_1", "beeth2_2", "elgar", "flower", "mend1", "mend2", "mend3",
+          "mozart1", "mozart2_1", "mozart2_2")
+
+
+# ----------------------------------------------------------------------------- real files
+@pytest.fixture(scope="module")
+def real() -> dict[str, list[Piece]]:
+    return {k: [read_tnua(p) for p in v] for k, v in tnua_piece_groups(TNUA_DIR).items()}
+
+
+def test_groups_are_twelve_pieces_by_ten_violinists():
+    groups = tnua_piece_groups(TNUA_DIR)
+    assert tuple(groups) == PIECES
+    for piece, files in groups.items():
+        assert [p.name for p in files] == [f"vio{i}_{piece}.csv" for i in range(1, 11)]
+    files = list_tnua(TNUA_DIR)
+    assert len(files) == 120 and files == sorted(files)
+
+
+def test_every_real_file_is_sane(real):
+    for piece, takes in real.items():
+        for i, pc in enumerate(takes, start=1):
+            assert pc.name == f"vio{i}_{piece}" and pc.source == "tnua"
+            assert pc.meta["piece"] == piece and pc.meta["annotator"] == i
+            onsets = np.array([n.onset for n in pc.notes])
+            assert onsets[0] == 0 and np.all(np.diff(onsets) >= 0)
+            for n in pc.notes:
+                assert n.duration > 0
+                assert n.bow is None and not n.slurred and not n.pizz and n.harmonic == 0
+                assert n.string is None or 0 <= n.string <= 3
+                assert n.position is None or 0 <= n.position < L.N_POSITIONS
+                assert n.finger is None or 0 <= n.finger <= 4
+                assert L.VIOLIN_LOWEST_MIDI <= n.pitch <= L.VIOLIN_HIGHEST_MIDI
+                if n.string is not None:
+                    assert n.pitch >= L.OPEN_STRING_MIDI[n.string]
+                assert re.fullmatch(rf"{re.escape(pc.name)}\.csv row \d+", n.where)
+            lengths = set(pc.meta["bar_lengths"].values())
+            assert lengths <= set(STANDARD_METERS_BEATS), (pc.name, lengths)
+            assert 100 <= pc.meta["total_beats"] <= 1300, pc.name
+            for s in range(4):
+                on = [n for n in pc.notes if n.string == s]
+                for a, b in zip(on, on[1:], strict=False):
+                    if b.onset > a.onset + TIME_TOL_BEATS:
+                        assert a.end <= b.onset + TIME_TOL_BEATS, (a.where, b.where)
+
+
+def test_the_ten_annotators_agree_on_the_timeline(real):
+    for piece, takes in real.items():
+        beats = np.array([t.meta["total_beats"] for t in takes])
+        notes = np.array([len(t.notes) for t in takes])
+        med_b, med_n = np.median(beats), np.median(notes)
+        assert np.all(np.abs(beats - med_b) <= 0.03 * med_b), (piece, beats)
+        assert np.all(np.abs(notes - med_n) <= 0.05 * med_n), (piece, notes)
+        common = {t.meta["common_bar_beats"] for t in takes}
+        assert len(common) == 1, (piece, common)
+    bach = real["bach2"]
+    assert {len(t.notes) for t in bach} == {1629} and {t.meta["total_beats"] for t in bach} == {413.0}
+    assert {t.meta["bars"] for t in bach} == {138}
+
+
+def test_known_quirks(real):
+    # string 0 (unknown) in mend2 (14 rows per annotator) and bach2 row 712
+    mend2 = real["mend2"][0]
+    unknown = [r for r in mend2.meta["repairs"] if "string unknown" in r or "string 0" in r]
+    assert len(unknown) == 14
+    bach = {n.where: n for n in real["bach2"][0].notes}
+    n712 = bach["vio1_bach2.csv row 712"]
+    # 73 in 1st position with finger 2 can only be the A string
+    assert (n712.string, n712.position, n712.finger) == (L.A, 0, 2)
+    # position 0 → None; below-open rows are repaired, never left on an impossible string
+    flower = real["flower"][0]
+    assert any("row 129" in r for r in flower.meta["repairs"])
+
+
+def test_meter_sections_and_double_stops(real):
+    b22 = real["beeth2_2"][0].meta["bar_lengths"]
+    assert b22[0] == 4.0 and b22[max(b22)] == 3.0  # a 4/4 opening, then 3/4
+    assert all(t.meta["double_stops"] > 0 for t in real["beeth2_2"])
+    assert all(t.meta["double_stops"] == 0 for t in real["bach2"])
+
+
+# ----------------------------------------------------------------------------- synthetic files
+def _row(pitch=69, start=0.0, dur=1.0, beat_type=3, string=3, pos=1, finger=0):
+    return f"{pitch},{start:f},{dur:f},{beat_type},{string},{pos},{finger}"
+
+
+A_STOPS = [(69, 0), (71, 1), (73, 2), (74, 3)]
+
+
+def _bar(beats, durs=None):
+    durs = durs or [1.0] * len(beats)
+    return [_row(A_STOPS[i % 4][0], b, d, finger=A_STOPS[i % 4][1])
+            for i, (b, d) in enumerate(zip(beats, durs, strict=True))]
+
+
+@pytest.fixture
+def write(tmp_path):
+    def _write(rows, name="vio3_test.csv", header=HEADER):
+        p = tmp_path / name
+        lines = ([header] if header is not None else []) + rows
+        p.write_text("\n".join(lines) + ("\n" if lines else ""))
+        return p
+
+    return _write
+
+
+def test_names_codes_and_no_bowing(write):
+    p = write([_row(55, 0, 1, string=1), _row(62, 1, 1, string=2), _row(69, 2, 1, string=3),
+               _row(78, 3, 1, string=4, pos=1, finger=1)])
+    pc = read_tnua(p)
+    assert pc.name == "vio3_test" and pc.meta["piece"] == "test" and pc.meta["annotator"] == 3
+    assert [n.string for n in pc.notes] == [L.G, L.D, L.A, L.E]
+    assert all(n.bow is None and not n.slurred for n in pc.notes)
+    assert pc.notes[0].where == "vio3_test.csv row 2"
+
+
+def test_new_bar_when_start_runs_backwards(write):
+    pc = read_tnua(write(_bar([0, 1, 2]) + _bar([0, 1, 2]) + _bar([0, 1, 2])))
+    assert [n.onset for n in pc.notes] == list(range(9))
+    assert pc.meta["bars"] == 3 and pc.meta["common_bar_beats"] == 3.0
+
+
+def test_repeated_start_same_string_is_a_new_bar_other_string_a_double_stop(write):
+    rows = _bar([0, 1, 2]) + _bar([0, 1, 2])
+    rows += [_row(71, 0, 3, finger=1)]  # a one-note bar on the A string
+    rows += [_row(74, 0, 1, finger=3), _row(62, 0, 1, string=2, finger=0)]  # same start, same string: new bar
+    rows += _bar([1, 2])
+    rows += _bar([0, 1, 2]) + _bar([0, 1, 2])
+    pc = read_tnua(write(rows))
+    on = {n.where: n.onset for n in pc.notes}
+    assert on["vio3_test.csv row 8"] == 6
+    assert on["vio3_test.csv row 9"] == on["vio3_test.csv row 10"] == 9  # double stop A + D
+    assert pc.meta["double_stops"] == 1 and pc.meta["bars"] == 6
+
+
+def test_repeated_start_with_another_duration_is_a_new_bar(write):
+    rows = _bar([0, 1, 2]) + _bar([0, 1, 2])
+    rows += [_row(69, 0, 1, string=3)]  # phrase ends on beat 1 (a 3/4 bar: quarter + rests)
+    rows += [_row(55, 0, 0.5, string=1), _row(57, 0.5, 0.5, string=1, finger=1)] + _bar([1, 2])
+    rows += _bar([0, 1, 2])
+    pc = read_tnua(write(rows))
+    on = {n.where: n.onset for n in pc.notes}
+    assert on["vio3_test.csv row 8"] == 6 and on["vio3_test.csv row 9"] == 9
+    assert pc.meta["double_stops"] == 0
+
+
+def test_negative_start_is_a_pickup(write):
+    rows = [_row(69, -1, 1)] + _bar([0, 1, 2]) + _bar([0, 1, 2])
+    pc = read_tnua(write(rows))
+    assert [n.onset for n in pc.notes] == list(range(7))
+    assert pc.meta["bar_lengths"][0] == 3.0
+
+
+def test_unknown_string_and_position(write):
+    rows = [_row(73, 0, 1, string=0, pos=1, finger=2),  # fits only the A string
+            _row(69, 1, 1, string=0, pos=0, finger=4),  # 4th finger, position unknown: any string
+            _row(69, 2, 1, string=3, pos=0, finger=0)]  # position 0 → None
+    pc = read_tnua(write(rows))
+    a, b, c = pc.notes
+    assert (a.string, a.position, a.finger) == (L.A, 0, 2)
+    assert b.string is None and b.finger == 4
+    assert c.string == L.A and c.position is None
+    rep = pc.meta["repairs"]
+    assert any("row 2" in r and "string unknown" in r for r in rep)
+    assert any("row 3" in r and "string 0 (unknown)" in r for r in rep)
+    # an open string with the string unknown: the pitch names it
+    pc = read_tnua(write([_row(62, 0, 1, string=0, pos=0, finger=0)]))
+    assert pc.notes[0].string == L.D
+
+
+@pytest.mark.parametrize("bad,what", [
+    ("69,0.0,1.0,3,3,1", "expected 7 columns"),
+    ("69,zero,1.0,3,3,1,0", "start must be a number"),
+    ("69,0.0,0.0,3,3,1,0", "duration must be > 0"),
+    ("69,0.0,1.0,9,3,1,0", "beat_type must be"),
+    ("69,0.0,1.0,3,7,1,0", "string must be 0"),
+    ("69,0.0,1.0,3,3,13,0", "position must be"),
+    ("69,0.0,1.0,3,3,1,6", "finger must be"),
+    ("50,0.0,1.0,3,3,1,0", "outside the violin range"),
+])
+def test_malformed_row_names_file_and_row(write, bad, what):
+    p = write(_bar([0, 1]) + [bad], name="vio1_broken.csv")
+    with pytest.raises(PieceError) as e:
+        read_tnua(p)
+    assert "vio1_broken.csv" in str(e.value) and "row 4" in str(e.value) and what in str(e.value)
+
+
+def test_below_open_string_strict(write):
+    p = write([_row(66, 0, 1, string=3, pos=3, finger=0)])
+    assert read_tnua(p).notes[0].string is None
+    with pytest.raises(PieceError, match=r"vio3_test\.csv row 2: .*cannot be played"):
+        read_tnua(p, strict=True)
+
+
+def test_empty_header_only_and_bad_names(write, tmp_path):
+    empty = tmp_path / "vio1_empty.csv"
+    empty.write_bytes(b"")
+    with pytest.raises(PieceError, match="has no notes"):
+        read_tnua(empty)
+    with pytest.raises(PieceError, match="has no notes"):
+        read_tnua(write([], name="vio2_hdr.csv"))
+    with pytest.raises(PieceError, match="expected a TNUA file name"):
+        read_tnua(write(_bar([0]), name="bach2.csv"))
+
+
+def test_groups_in_violinist_order(tmp_path):
+    for i in (10, 2, 1):
+        (tmp_path / f"vio{i}_x.csv").write_text(HEADER)
+    (tmp_path / "COLUMNS.md").write_text("")
+    assert [p.name for p in tnua_piece_groups(tmp_path)["x"]] == ["vio1_x.csv", "vio2_x.csv", "vio10_x.csv"]
+    (tmp_path / "stray.csv").write_text(HEADER)
+    with pytest.raises(PieceError, match="stray.csv"):
+        tnua_piece_groups(tmp_path)
