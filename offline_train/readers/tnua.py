@@ -42,6 +42,7 @@ from .ytvf import (
     check_pitch,
     count_double_stops,
     infer_bar_lengths,
+    parse_int,
     parse_number,
     read_table,
     trim_string_overlaps,
@@ -85,13 +86,13 @@ def _parse_row(path: Path, line: int, cells: list[str], repairs: list[str], stri
                ) -> tuple[float, Note]:
     where = f"{path.name} row {line}"
     num = dict(zip(COLUMNS, cells, strict=True))
-    pitch = parse_number(num["pitch"], "pitch", where, integer=True)
+    pitch = parse_int(num["pitch"], "pitch", where)
     start = parse_number(num["start"], "start", where)
     dur = parse_number(num["duration"], "duration", where)
-    beat_type = parse_number(num["beat_type"], "beat_type", where, integer=True)
-    s_file = parse_number(num["string"], "string", where, integer=True)
-    p_file = parse_number(num["position"], "position", where, integer=True)
-    finger = parse_number(num["finger"], "finger", where, integer=True)
+    beat_type = parse_int(num["beat_type"], "beat_type", where)
+    s_file = parse_int(num["string"], "string", where)
+    p_file = parse_int(num["position"], "position", where)
+    finger = parse_int(num["finger"], "finger", where)
     if dur <= 0:
         raise PieceError(f"{where}: duration must be > 0 beats, got {dur}")
     if beat_type not in BEAT_TYPES:
@@ -107,14 +108,14 @@ def _parse_row(path: Path, line: int, cells: list[str], repairs: list[str], stri
     position = None if p_file == UNKNOWN_POSITION else p_file - 1
     if s_file == UNKNOWN_STRING:
         n_before = len(repairs)
-        string, position, finger = check_fingering(pitch, None, position, finger, 0, where, repairs)
+        string, position, stop = check_fingering(pitch, None, position, finger, 0, where, repairs)
         if len(repairs) == n_before:
             repairs.append(f"{where}: string 0 (unknown) → string left to the planner")
     else:
-        string, position, finger = check_fingering(pitch, FILE_STRING_CODES[s_file], position, finger, 0,
-                                                   where, repairs, strict=strict)
+        string, position, stop = check_fingering(pitch, FILE_STRING_CODES[s_file], position, finger, 0,
+                                                 where, repairs, strict=strict)
     return start, Note(pitch=pitch, onset=0.0, duration=dur, string=string, position=position,
-                       finger=finger, where=where)
+                       finger=stop, where=where)
 
 
 def split_bars(rows: list[tuple[float, Note]]) -> list[int]:

@@ -104,20 +104,25 @@ def read_table(path: Path, columns: tuple[str, ...]) -> list[tuple[int, list[str
     return rows
 
 
-def parse_number(cell: str, column: str, where: str, *, integer: bool = False,
-                 empty: float | None = None) -> float:
-    """One numeric cell; ``empty`` is the value of a blank cell (None: blank is an error)."""
-    if cell == "" and empty is not None:
-        return empty
+def parse_number(cell: str, column: str, where: str) -> float:
+    """One numeric cell (beats, ...); a blank or non-numeric cell raises :class:`PieceError`."""
     try:
         v = float(cell)
     except ValueError:
         raise PieceError(f"{where}: {column} must be a number, got {cell!r}") from None
     if not math.isfinite(v):
         raise PieceError(f"{where}: {column} must be finite, got {cell!r}")
-    if integer and v != int(v):
+    return v
+
+
+def parse_int(cell: str, column: str, where: str, *, empty: int | None = None) -> int:
+    """One whole-number cell (codes, MIDI pitch); ``empty`` is the value of a blank cell (None: an error)."""
+    if cell == "" and empty is not None:
+        return empty
+    v = parse_number(cell, column, where)
+    if v != int(v):
         raise PieceError(f"{where}: {column} must be a whole number, got {cell!r}")
-    return int(v) if integer else v
+    return int(v)
 
 
 def check_pitch(pitch: int, harmonic: int, where: str) -> None:
@@ -309,10 +314,10 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         return (x["downbeat"] and x["contiguous"] and x["n_onsets"] >= 2
                 and b + 1 in st and st[b + 1]["downbeat"])
 
-    common = _mode(_round_up(st[b]["last_end"], METER_GRID_BEATS) for b in nums if full(b))
-    if common is None:
-        common = _mode(_round_up(st[b]["end_max"], METER_GRID_BEATS) for b in nums)
-    common = max(float(common), METER_GRID_BEATS)
+    mode = _mode(_round_up(st[b]["last_end"], METER_GRID_BEATS) for b in nums if full(b))
+    if mode is None:
+        mode = _mode(_round_up(st[b]["end_max"], METER_GRID_BEATS) for b in nums)
+    common = max(float(mode if mode is not None else METER_GRID_BEATS), METER_GRID_BEATS)
     grid = 1.0 if common.is_integer() else METER_GRID_BEATS
     layout = BarLayout({}, {}, common, grid)
 
@@ -336,9 +341,10 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
     # (exactly) is that section's meter
     lengths = layout.lengths
     section: list[int] = []
-    for b in [*seq, None]:
-        if b is not None and not exact_common[b]:
-            section.append(b)
+    with_end: list[int | None] = [*seq, None]  # None closes the last section
+    for cur in with_end:
+        if cur is not None and not exact_common[cur]:
+            section.append(cur)
             continue
         counts = Counter(need[c] for c in section if need[c] > common + TIME_TOL_BEATS
                          and need[c] in STANDARD_METERS_BEATS)
@@ -346,8 +352,8 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         meter = max(meters) if meters else common
         for c in section:
             lengths[c] = meter if need[c] <= meter + TIME_TOL_BEATS else _meter_at_least(need[c], grid)
-        if b is not None:
-            lengths[b] = common
+        if cur is not None:
+            lengths[cur] = common
         section = []
 
     def ends_on_grid(b: int) -> float | None:
@@ -357,22 +363,24 @@ def infer_bar_lengths(bars: Mapping[int, BarArrays]) -> BarLayout:
         return f if exact and f < common and x["onset_max"] < f else None
 
     run: list[int] = []
-    for b in [*nums, None]:
-        f = ends_on_grid(b) if b is not None and full(b) else None
-        if f is not None and run and b == run[-1] + 1 and ends_on_grid(run[-1]) == f:
-            run.append(b)
+    present_end: list[int | None] = [*nums, None]  # None closes the last run
+    for cur in present_end:
+        f = ends_on_grid(cur) if cur is not None and full(cur) else None
+        if f is not None and run and cur == run[-1] + 1 and ends_on_grid(run[-1]) == f:
+            run.append(cur)
             continue
-        if len(run) >= METER_RUN_MIN_BARS:
-            short = ends_on_grid(run[0])
+        short = ends_on_grid(run[0]) if run else None
+        if short is not None and len(run) >= METER_RUN_MIN_BARS:
             for r in run:
                 lengths[r] = short
             layout.meter_runs.append((run[0], run[-1], short))
-        run = [b] if f is not None else []
+        run = [cur] if cur is not None and f is not None else []
     b0 = nums[0]
     x0 = st[b0]
-    if (x0["downbeat"] and x0["contiguous"] and b0 + 1 in st and st[b0 + 1]["downbeat"]
-            and ends_on_grid(b0) is not None and lengths[b0] >= common):
-        lengths[b0] = layout.pickup = ends_on_grid(b0)
+    pickup = ends_on_grid(b0)
+    if (pickup is not None and x0["downbeat"] and x0["contiguous"] and b0 + 1 in st
+            and st[b0 + 1]["downbeat"] and lengths[b0] >= common):
+        lengths[b0] = layout.pickup = pickup
     t = 0.0
     for b in range(nums[0], nums[-1] + 1):
         layout.starts[b] = t
@@ -459,15 +467,15 @@ def list_ytvf(directory: Path) -> list[Path]:
 def _parse_row(path: Path, line: int, cells: list[str], repairs: list[str], strict: bool) -> _Row:
     where = f"{path.name} row {line}"
     num = {c: cells[i] for i, c in enumerate(COLUMNS)}
-    pitch = parse_number(num["pitch"], "pitch", where, integer=True)
-    bar = parse_number(num["bars"], "bars", where, integer=True)
+    pitch = parse_int(num["pitch"], "pitch", where)
+    bar = parse_int(num["bars"], "bars", where)
     start = parse_number(num["start"], "start", where)
     dur = parse_number(num["duration"], "duration", where)
-    s_file = parse_number(num["string"], "string", where, integer=True)
-    p_file = parse_number(num["position"], "position", where, integer=True)
-    finger = parse_number(num["finger"], "finger", where, integer=True)
-    bowing = parse_number(num["bowing"], "bowing", where, integer=True)
-    h_file = parse_number(num["harmonic"], "harmonic", where, integer=True, empty=0)
+    s_file = parse_int(num["string"], "string", where)
+    p_file = parse_int(num["position"], "position", where)
+    finger = parse_int(num["finger"], "finger", where)
+    bowing = parse_int(num["bowing"], "bowing", where)
+    h_file = parse_int(num["harmonic"], "harmonic", where, empty=0)
     if bar < 0:
         raise PieceError(f"{where}: bars must be ≥ 0, got {bar}")
     if start < 0:
@@ -496,14 +504,14 @@ def _parse_row(path: Path, line: int, cells: list[str], repairs: list[str], stri
         repairs.append(f"{where}: bowing {bowing} (undocumented) → bow left to the planner")
     else:
         raise PieceError(f"{where}: bowing must be 1 (down), 2 (up), 3 or 4 (pizz), got {bowing}")
-    position = p_file - POSITION_FIRST
+    position: int | None = p_file - POSITION_FIRST
     if p_file > POSITION_CLASSES:
         position = POSITION_CLASSES - 1
         repairs.append(f"{where}: position {p_file} is above the {POSITION_CLASSES}th → {POSITION_CLASSES}th")
     check_pitch(pitch, harmonic, where)
-    string, position, finger = check_fingering(pitch, FILE_STRING_CODES[s_file], position, finger, harmonic,
-                                               where, repairs, strict=strict)
-    note = Note(pitch=pitch, onset=0.0, duration=dur, string=string, position=position, finger=finger,
+    string, position, stop = check_fingering(pitch, FILE_STRING_CODES[s_file], position, finger, harmonic,
+                                             where, repairs, strict=strict)
+    note = Note(pitch=pitch, onset=0.0, duration=dur, string=string, position=position, finger=stop,
                 bow=bow, pizz=pizz, harmonic=harmonic, where=where)
     return _Row(line, bar, start, note)
 
