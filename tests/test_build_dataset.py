@@ -1,0 +1,139 @@
+"""The dataset builder end to end on real YTVF pieces, and the motion invariants on what it built."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from scipy.stats import spearmanr
+
+from models import labels as L
+from models import skeleton as S
+from models.features import FeatureConfig, logmel
+from offline_train import build_dataset as B
+
+
+@pytest.fixture(scope="session")
+def built(shared_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    rc = B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--pieces", "3",
+                 "--renderer", "builtin", "--seed", "7"])
+    assert rc == 0
+    return out
+
+
+def _files(out):
+    return sorted(out.glob("*/*.npz"))
+
+
+def test_layout_and_summary(built):
+    files = _files(built)
+    splits = {f.parent.name for f in files}
+    assert splits == {"train", "validation", "test"}
+    summary = json.loads((built / "summary.json").read_text())
+    assert summary["pieces"] == 3 and summary["performances"] == len(files)
+    assert summary["skipped"] == 0
+    assert not list(built.glob("*/.*.tmp"))
+    # split by piece: one piece never in two splits
+    owner = {}
+    for f in files:
+        with np.load(f) as z:
+            assert owner.setdefault(str(z["piece"]), f.parent.name) == f.parent.name
+    # the test piece carries held-out performer and sound takes
+    test_perf = {str(np.load(f)["performer"]) for f in built.glob("test/*.npz")}
+    train_perf = {str(np.load(f)["performer"]) for f in built.glob("train/*.npz")}
+    assert test_perf - train_perf
+
+
+def test_file_contract(built):
+    for f in _files(built):
+        with np.load(f) as z:
+            audio, sr, fps = z["audio"], int(z["sr"]), int(z["fps"])
+            T = len(z["mel"])
+            assert audio.dtype == np.float32 and audio.ndim == 1 and sr == 24_000 and fps == 60
+            assert z["mel"].shape == (len(audio) // 400, 128) and z["mel"].dtype == np.float32
+            assert z["labels"].shape == (T, 4) and z["labels"].dtype == np.int8
+            L.check_labels(z["labels"])
+            assert z["joints"].shape == (T, 75, 3) and z["joints"].dtype == np.float32
+            np.testing.assert_array_equal(z["parents"], S.PARENTS)
+            assert str(z["performer"]) and str(z["source"]) == "ytvf"
+            assert np.all(np.isfinite(audio)) and np.max(np.abs(audio)) <= 1.0
+            # the stored mel is the models/ extractor's output on the stored audio
+            np.testing.assert_allclose(logmel(audio[: 60 * 400], FeatureConfig()), z["mel"][:60], atol=1e-5)
+            # every head is exercised; there is playing and there is silence
+            assert np.mean(z["labels"][:, 0] != L.NONE["bow"]) > 0.5
+            assert np.any(np.all(z["labels"] == L.NONE_ROW, axis=1))
+
+
+def _invariants(z):
+    j = z["joints"].astype(np.float64)
+    fps = int(z["fps"])
+    lab = z["labels"]
+    bl = S.bone_lengths(j)
+    bone_dev = np.max(np.abs(bl - bl[0]))
+    vel = np.diff(j, axis=0) * fps  # (T-1, 75, 3), velocity between frame t and t+1
+    speed = np.max(np.linalg.norm(vel, axis=-1))
+    # right wrist lateral velocity vs bow direction (down bow: +x)
+    vx = np.gradient(j[:, S.INDEX["r_wrist"], 0]) * fps
+    bowed = lab[:, 0] != L.NONE["bow"]
+    moving = bowed & (np.abs(vx) > 0.02)
+    agree = np.mean(np.sign(vx[moving]) == np.where(lab[moving, 0] == L.DOWN, 1, -1))
+    # elbow height vs string (E=0 … G=3) over bowed frames
+    rho_elbow = spearmanr(lab[bowed, 1], j[bowed, S.INDEX["r_elbow"], 2]).statistic
+    # left wrist to left shoulder vs position over pressed frames
+    pressed = (lab[:, 2] != L.OPEN) & (lab[:, 2] != L.NONE["finger"])
+    dist = np.linalg.norm(j[:, S.INDEX["l_wrist"]] - j[:, S.INDEX["l_shoulder"]], axis=-1)
+    rho_pos = spearmanr(lab[pressed, 3], dist[pressed]).statistic
+    return bone_dev, speed, agree, rho_elbow, rho_pos
+
+
+def test_motion_invariants_on_every_built_piece(built):
+    for f in _files(built):
+        with np.load(f) as z:
+            bone_dev, speed, agree, rho_elbow, rho_pos = _invariants(z)
+        assert bone_dev <= 1e-4, f"{f.name}: bone length varies by {bone_dev * 1000:.3f} mm"
+        assert speed <= 8.0, f"{f.name}: a joint moves at {speed:.2f} m/s"
+        assert agree >= 0.90, f"{f.name}: right wrist x velocity agrees with the bow on {agree:.1%}"
+        assert rho_elbow >= 0.3, f"{f.name}: elbow height vs string rho = {rho_elbow:.2f}"
+        assert rho_pos <= -0.3, f"{f.name}: wrist-shoulder distance vs position rho = {rho_pos:.2f}"
+
+
+def test_split_is_deterministic_and_by_piece():
+    pieces = [B.PieceRef(f"ytvf:p{i}", "ytvf", (f"p{i}.csv",)) for i in range(24)]
+    pieces += [B.PieceRef(f"tnua:q{i}", "tnua", tuple(f"vio{k}_q{i}.csv" for k in range(1, 11)))
+               for i in range(12)]
+    a, b, c = B.assign_splits(pieces, 0), B.assign_splits(pieces, 0), B.assign_splits(pieces, 1)
+    assert a == b and a != c
+    for src in ("ytvf", "tnua"):
+        got = [a[p.key] for p in pieces if p.source == src]
+        assert {"train", "validation", "test"} <= set(got)
+        assert got.count("train") > got.count("test")
+
+
+def test_bad_csv_is_skipped_and_counted(shared_data, tmp_path, capsys):
+    src = tmp_path / "ytvf"
+    src.mkdir()
+    shutil.copy(shared_data / "ytvf" / "Gluck Melodie.csv", src / "Gluck Melodie.csv")
+    (src / "Broken.csv").write_text("pitch,bars,start,duration,string,position,finger,bowing,harmonic\n"
+                                    "76,1,0,1,3,1,1,1,\n77,1,one,1,3,1,2,2,\n")
+    (src / "Empty.csv").write_text("pitch,bars,start,duration,string,position,finger,bowing,harmonic\n")
+    (src / "Too low.csv").write_text("pitch,bars,start,duration,string,position,finger,bowing,harmonic\n"
+                                     "40,1,0,1,1,1,1,1,\n")
+    out = tmp_path / "out"
+    rc = B.main(["--ytvf", str(src), "--out", str(out), "--renderer", "builtin", "--jobs", "1"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped"] == 3 and summary["performances"] >= 1
+    why = "\n".join(summary["skipped_why"])
+    assert "Broken.csv" in why and "row 3" in why
+    assert "Empty.csv" in why and "Too low.csv" in why
+    assert "skipped 3" in capsys.readouterr().out
+    assert not list(out.glob("*/.*.tmp"))
+    assert all(f.stat().st_size > 0 for f in out.glob("*/*.npz"))
+
+
+def test_bad_settings_are_clear_errors(tmp_path, capsys):
+    assert B.main(["--ytvf", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        B.main(["--out", str(tmp_path / "o")])  # no source at all
