@@ -15,20 +15,24 @@ sit one semitone lower (a "low 1", e.g. B♭ on the A string in 1st position)
 and, where the next degree is a whole tone away, one semitone higher; the
 other fingers stand :data:`FINGER_SPANS_ST` semitones above the index
 (middle +1/+2, ring +2…+4, pinky +4…+6, the outer values being contractions
-and extensions with a stretch cost). A stopped note on string *s* with offset
+and extensions, which cost). A stopped note on string *s* with offset
 *o* semitones above the open string is playable as (*s*, *n*, *f*) when some
 index placement *b* and span *d* give ``b + d = o``. An open string
 (finger 0) is played only at its own pitch, and from any hand position: the
 position label of an open note is where the hand is, as in TNUA.
 
-Checked against the annotations (``tests/test_planner.py``): 99 % of the
-YTVF and TNUA notes that are not harmonics have their annotated
+Checked against the annotations (``tests/test_planner.py``): 98.8 % of the
+YTVF and 98.0 % of the TNUA notes that are not harmonics have their annotated
 (string, position, finger) among :func:`fingering_candidates` of their pitch;
-the rest are mostly annotation slips (a finger or string off by one).
+the rest are mostly annotation slips (a finger or string off by one) and a
+few stretches wider than the model's.
 
 Fingering is a Viterbi search over the candidates of every note (a double
 stop is one step whose candidates are pairs on adjacent strings in one
-hand position). Costs (:class:`FingeringCosts`): higher positions, stretches
+hand position; a chord no such placement holds is planned as a rolled
+chord, note by note). The cost is a weighted sum of features
+(:data:`UNARY_FEATURES`, :data:`TRANSITION_FEATURES`, weights in
+:class:`FingeringCosts`): higher positions, stretches
 away from the hand frame, open strings (more so on long notes, which a
 player vibrates), the pinky; shifts (a fixed part plus a part per semitone
 of hand travel, cheaper on an open string or across a rest, dearer against
@@ -278,7 +282,7 @@ def fingering_candidates(pitch: int) -> list[tuple[int, int, int]]:
     """
     pitch = _check_pitch(pitch)
     stopped, _ = _candidates(pitch)
-    out = [tuple(int(v) for v in r) for r in stopped]
+    out: list[tuple[int, int, int]] = [(int(s), int(p), int(f)) for s, p, f in stopped]
     for s in range(N_STRINGS):
         if pitch == OPEN_MIDI[s]:
             out.extend((s, p, L.OPEN) for p in range(L.N_POSITIONS))
@@ -755,7 +759,7 @@ def _plan_bows(piece: Piece, slurred: list[bool], costs: BowingCosts) -> list[in
     bars = _bars(piece)
     unaries: list[np.ndarray] = []
     relaxed: list[bool] = []  # a retake before this stroke is natural (rest or long stroke before)
-    prev_len: float | None = None
+    last_end, last_len = 0.0, None
     for st, given in zip(strokes, stroke_dir, strict=True):
         first = notes[st[0][0]]
         end = max(notes[i].end for g in st for i in g)
@@ -770,11 +774,11 @@ def _plan_bows(piece: Piece, slurred: list[bool], costs: BowingCosts) -> list[in
         elif not unaries:
             u[L.UP] += costs.first_up
         relaxed.append(
-            prev_len is not None
-            and (first.onset - prev_end >= REST_MIN_BEATS or prev_len >= LONG_STROKE_BEATS)
+            last_len is not None
+            and (first.onset - last_end >= REST_MIN_BEATS or last_len >= LONG_STROKE_BEATS)
         )
         unaries.append(u)
-        prev_end, prev_len = end, end - first.onset
+        last_end, last_len = end, end - first.onset
 
     def trans(k: int) -> np.ndarray:
         r = costs.retake_after_rest if relaxed[k] else costs.retake

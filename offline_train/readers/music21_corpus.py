@@ -286,25 +286,28 @@ def _melody_elements(part):
 def _bar_onsets(part) -> list[float]:
     """Downbeats in quarter notes from the part's start.
 
-    A bar shorter than its time signature (a pickup, or half a bar split by a
-    repeat sign) does not start on a downbeat unless the short bars before it
-    already add up to a whole bar.
+    A bar shorter than its time signature is a pickup (no downbeat) when a full
+    bar follows it; two short bars in a row are a bar split by a repeat sign or
+    a section's short last bar and the next section's pickup: the first starts
+    on a downbeat, the second does not. A short last bar starts on a downbeat.
     """
     from music21 import stream
 
+    measures = list(part.getElementsByClass(stream.Measure))
+    short = [
+        float(m.duration.quarterLength) < float(m.barDuration.quarterLength) - TIME_TOL_BEATS
+        or m.paddingLeft > 0
+        for m in measures
+    ]
     out = []
-    carry = 0.0  # length of the short bars since the last downbeat
-    for k, m in enumerate(part.getElementsByClass(stream.Measure)):
-        bar = float(m.barDuration.quarterLength)
-        length = float(m.duration.quarterLength)
-        short = length < bar - TIME_TOL_BEATS
-        if k == 0 and (short or m.paddingLeft > 0):
-            continue  # a pickup bar
-        if carry <= TIME_TOL_BEATS:
-            out.append(float(m.offset))
-        carry = 0.0 if not short else carry + length
-        if carry >= bar - TIME_TOL_BEATS:
-            carry = 0.0
+    k = 0
+    while k < len(measures):
+        if not short[k] or k + 1 == len(measures):
+            out.append(float(measures[k].offset))
+        elif short[k + 1]:
+            out.append(float(measures[k].offset))
+            k += 1  # the second of the pair is no downbeat
+        k += 1
     return out
 
 
