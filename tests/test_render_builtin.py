@@ -94,6 +94,16 @@ def test_strokes_voices_of_double_stops_and_pizz() -> None:
     assert by_notes[(3,)].pizz and by_notes[(4,)].pizz  # pizzicato never slurs
 
 
+def test_reattack_after_a_rest_is_not_a_bow_change(gapped: Performance) -> None:
+    first, second = strokes(gapped)
+    assert not first.bow_change_after and first.end == 0.8 and second.serial == 1
+
+
+def test_overlapping_strokes_of_one_voice_are_cut() -> None:
+    first, _ = strokes(perf([note(69, 0.1, 0.6), note(71, 0.5, 0.9)], 1.2))
+    assert first.end == 0.5 and first.bow_change_after
+
+
 def test_slur_after_long_gap_starts_new_stroke() -> None:
     st = strokes(perf([note(69, 0.1, 0.4), note(71, 1.0, 1.3, new_stroke=False)], 1.5))
     assert len(st) == 2

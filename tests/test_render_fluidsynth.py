@@ -54,8 +54,14 @@ def f0_track(x: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def sounds() -> list[str]:
+    """Every sound of FLUID_SOUNDS: CI installs their soundfonts (see the Makefile's APT_PACKAGES)."""
     names = available_sounds("fluidsynth")
-    assert MAIN in names, f"FluidR3_GM.sf2 (Debian fluid-soundfont-gm) is needed by these tests: {F.FLUIDR3}"
+    missing = sorted({F.FLUID_SOUNDS[s].soundfont for s in F.FLUID_SOUNDS if s not in names})
+    assert not missing, (
+        f"soundfonts missing: {missing} (Debian fluid-soundfont-gm, timgm6mb-soundfont, "
+        "musescore-general-soundfont-small)"
+    )
+    assert names == F.available_sounds()
     return names
 
 
@@ -68,8 +74,7 @@ def phrase() -> Performance:
 
 
 # --- output contract ---------------------------------------------------------------------------------
-def test_every_available_sound_renders(sounds: list[str], phrase: Performance) -> None:
-    assert set(sounds) <= set(F.FLUID_SOUNDS)
+def test_every_sound_renders(sounds: list[str], phrase: Performance) -> None:
     for s in sounds:
         x = render(phrase, s)
         assert x.dtype == np.float32 and x.shape == (round(phrase.duration * SR),), s
@@ -108,8 +113,6 @@ def test_silence_outside_notes() -> None:
 @pytest.mark.parametrize("sound", [MAIN, "fluid:timgm-violin", "fluid:musescore-violin"])
 @pytest.mark.parametrize("pitch", [62, 69, 81])
 def test_fundamental_matches_pitch(sounds: list[str], sound: str, pitch: int) -> None:
-    if sound not in sounds:
-        pytest.skip(f"soundfont of {sound} not installed")
     x = render(perf([note(pitch, 0.1, 1.6)], 1.8), sound)
     f0 = np.median(f0_track(seg(x, 0.4, 1.4)))
     assert f0 == pytest.approx(440.0 * 2 ** ((pitch - 69) / 12), rel=0.01)
@@ -127,8 +130,6 @@ def _boundary_dip(x: np.ndarray, boundary: float) -> float:
 def test_bow_change_audible_slur_smooth(
     sounds: list[str], sound: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if sound not in sounds:
-        pytest.skip(f"soundfont of {sound} not installed")
     monkeypatch.setattr(render_pkg, "SWELL_DB", 0.0)  # compare articulation alone
 
     def two(new_stroke: bool, second: int = 69) -> np.ndarray:

@@ -313,7 +313,8 @@ def normalise_peak(audio: np.ndarray, peak_dbfs: float = PEAK_DBFS) -> np.ndarra
 
 # the renderers import the helpers above from this package
 from offline_train.render.builtin import BUILTIN_SOUNDS, render_builtin  # noqa: E402
-from offline_train.render.fluidsynth import FLUID_SOUNDS, available_fluid_sounds, render_fluidsynth  # noqa: E402
+from offline_train.render.fluidsynth import FLUID_SOUNDS, render_fluidsynth  # noqa: E402
+from offline_train.render.fluidsynth import available_sounds as available_fluid_sounds  # noqa: E402
 
 BUILTIN_PREFIX = "builtin:"
 FLUID_PREFIX = "fluid:"

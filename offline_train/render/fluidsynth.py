@@ -150,7 +150,7 @@ def import_fluidsynth() -> Any:
     return fluidsynth
 
 
-def available_fluid_sounds() -> list[str]:
+def available_sounds() -> list[str]:
     """Names in :data:`FLUID_SOUNDS` whose soundfont file exists here ([] without FluidSynth)."""
     try:
         import_fluidsynth()
