@@ -147,34 +147,36 @@ class FingeringCosts:
     One field per name of :data:`UNARY_FEATURES` and :data:`TRANSITION_FEATURES`;
     a negative weight is a preference. The defaults were set by hand and refined
     by a coordinate search on the TNUA annotations of violinists 1, 4 and 7
-    (12 pieces each); YTVF is kept apart to measure them (``tests/test_planner.py``).
+    (12 pieces each), keeping every shift cost positive (``shift`` plus
+    ``shift_free`` or ``shift_rest`` > 0); YTVF is kept apart to measure them
+    (``tests/test_planner.py``).
     """
 
     position: float = 0.35
     even_position: float = 0.25
-    index_off: float = 0.7
+    index_off: float = 0.35
     contraction: float = 0.7
-    extension: float = 0.7
+    extension: float = 1.3
     open_string: float = 0.0
-    open_long: float = 1.5
+    open_long: float = 2.25
     pinky: float = 0.3
-    position_long: float = 0.0
+    position_long: float = -0.3
     e_string_long: float = 0.0
     string_e: float = 0.0
-    string_d: float = 0.0
-    string_g: float = 0.0
-    shift: float = 1.2
-    shift_travel: float = 0.15
-    shift_free: float = -0.8
-    shift_rest: float = -0.7
-    shift_fast: float = 0.6
+    string_d: float = -0.3
+    string_g: float = 0.3
+    shift: float = 0.9
+    shift_travel: float = 0.45
+    shift_free: float = -0.275
+    shift_rest: float = -0.55
+    shift_fast: float = 0.9
     shift_contrary: float = 1.0
-    crossing: float = 0.5
-    crossing_legato: float = 0.25
-    crossing_skip: float = 0.5
+    crossing: float = 0.2
+    crossing_legato: float = 0.425
+    crossing_skip: float = 0.8
     finger_order: float = 3.0
     finger_order_cross: float = 1.0
-    finger_slide: float = 0.6
+    finger_slide: float = 0.9
     finger_hop: float = 0.3
     substitution: float = 0.4
 

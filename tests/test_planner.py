@@ -266,6 +266,7 @@ def _read_ytvf(path: Path) -> list[Note]:
 
 
 def _read_tnua(path: Path) -> list[Note]:
+    """Placements of one TNUA CSV; ``start`` counts within a bar, so onsets are not in order here."""
     notes = []
     with open(path, newline="") as fh:
         for k, r in enumerate(csv.DictReader(fh)):
@@ -302,8 +303,8 @@ def test_candidate_model_covers_the_annotations(shared_data):
 def test_agreement_with_ytvf_violinists(shared_data):
     """Plan YTVF with its fingering removed; compare note by note with the annotation.
 
-    Measured: string 0.78, position 0.49, finger 0.54, all three 0.45; the
-    lowest-position rule: 0.72, 0.44, 0.45, 0.36.
+    Measured: string 0.756, position 0.504, finger 0.554, all three 0.451; the
+    lowest-position rule: 0.722, 0.437, 0.448, 0.358.
     """
     hits = np.zeros(4)
     base = np.zeros(4)
@@ -327,5 +328,5 @@ def test_agreement_with_ytvf_violinists(shared_data):
     acc, base_acc = hits / n_total, base / n_total
     print(f"YTVF, {n_total} notes: planner {np.round(acc, 4)}, lowest position {np.round(base_acc, 4)}")
     assert n_total > 14000
-    assert acc[0] >= 0.75 and acc[1] >= 0.46 and acc[2] >= 0.51 and acc[3] >= 0.42, acc
+    assert acc[0] >= 0.74 and acc[1] >= 0.48 and acc[2] >= 0.53 and acc[3] >= 0.43, acc
     assert (acc > base_acc).all(), (acc, base_acc)
