@@ -385,3 +385,12 @@ def test_list_ytvf_skips_other_files(tmp_path):
     assert [p.name for p in list_ytvf(tmp_path)] == ["a.csv", "b.csv"]
     with pytest.raises(FileNotFoundError, match="expected a directory"):
         list_ytvf(tmp_path / "nope")
+
+
+def test_bar_onsets_give_the_downbeats(real):
+    mozart = real["Mozart Minuet"].meta
+    assert mozart["bar_onsets"][:3] == [1.0, 4.0, 7.0]  # one-beat pickup in 3/4, left out
+    for pc in real.values():
+        b = pc.meta["bar_onsets"]
+        assert b == sorted(b) and b[0] >= 0 and len(b) >= 8
+        assert b[-1] <= pc.meta["total_beats"]

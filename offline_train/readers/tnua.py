@@ -163,11 +163,12 @@ def read_tnua(path: Path, *, strict: bool = False) -> Piece:
     bars = split_bars(rows)
     layout = infer_bar_lengths(bar_table((b, s, n) for b, (s, n) in zip(bars, rows, strict=True)))
     onsets = np.array([layout.starts[b] + s for b, (s, _) in zip(bars, rows, strict=True)])
-    onsets -= onsets.min()
+    first = float(onsets.min())
+    onsets -= first
     order = np.argsort(onsets, kind="stable")
     notes = [rows[k][1].copy(onset=float(onsets[k])) for k in order]
     trim_string_overlaps(notes, repairs)
     meta = {"file": str(path), "piece": piece_name, "annotator": annotator, "rows": len(rows),
             "repairs": repairs, "double_stops": count_double_stops(notes), "bars": bars[-1] + 1,
-            "total_beats": max(n.end for n in notes), **bar_meta(layout)}
+            "total_beats": max(n.end for n in notes), **bar_meta(layout, first)}
     return Piece(name=path.stem, source="tnua", notes=notes, meta=meta)

@@ -430,9 +430,16 @@ def trim_string_overlaps(notes: list[Note], repairs: list[str]) -> None:
         last[n.string] = n
 
 
-def bar_meta(layout: BarLayout) -> dict:
-    """The bar-length summary put into ``piece.meta``."""
+def bar_meta(layout: BarLayout, first_onset: float) -> dict:
+    """The bar-length summary put into ``piece.meta``.
+
+    ``bar_onsets``: the start of every bar in beats from the first note (the
+    planner's downbeats); a pickup bar, which starts before the first note, is left out.
+    """
+    onsets = sorted(float(s - first_onset) for s in layout.starts.values()
+                    if s - first_onset > -TIME_TOL_BEATS)
     return {
+        "bar_onsets": [max(0.0, b) for b in onsets],
         "common_bar_beats": layout.common,
         "bar_lengths": dict(layout.lengths),
         "bar_length_counts": dict(sorted(Counter(layout.lengths.values()).items())),
@@ -585,12 +592,13 @@ def read_ytvf(path: Path, *, strict: bool = False) -> Piece:
     _fix_tied_bar_numbers(path, rows, repairs)
     layout = infer_bar_lengths(bar_table([(r.bar, r.start, r.note) for r in rows]))
     onsets = np.array([layout.starts[r.bar] + r.start for r in rows])
-    onsets -= onsets.min()
+    first = float(onsets.min())
+    onsets -= first
     order = np.argsort(onsets, kind="stable")
     notes = [rows[k].note.copy(onset=float(onsets[k])) for k in order]
     trim_string_overlaps(notes, repairs)
     mark_slurs(notes)
     meta = {"file": str(path), "rows": len(rows), "repairs": repairs,
             "double_stops": count_double_stops(notes), "total_beats": max(n.end for n in notes),
-            **bar_meta(layout)}
+            **bar_meta(layout, first)}
     return Piece(name=path.stem, source="ytvf", notes=notes, meta=meta)
