@@ -3,6 +3,7 @@
     python -m offline_train.train --data DIR --out RUN [--stage bf|motion|both]
         [--form causal|bidirectional] [--preset rt|paper] [--lookahead K]
         [--steps N] [--batch-bf 8] [--batch-motion 32] [--window 128] [--lr 1e-3] [--seed S] [--resume]
+        [--model stack|audio_lstm|single_branch]
 
     torchrun --nproc_per_node=2 -m offline_train.train ...   # DDP: gloo on CPU, nccl on GPU
 
@@ -12,6 +13,11 @@ optimiser, step, normalisation stats), ``log.csv``, ``log.json`` and
 ``loss_curve.png``. The motion stage learns from ground-truth one-hots with
 realistic corruption and is validated on the bowing/fingering network's own
 posteriors when ``bf.pt`` exists in RUN.
+
+``--model`` picks what is trained: ``stack`` (default) the two networks
+above; a baseline of :mod:`models.baselines` (``audio_lstm``,
+``single_branch``) trains the motion stage only, into ``motion.pt`` with the
+same config and a ``model_kind`` entry naming the baseline.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import torch
 from torch import nn
 
 from models import labels as L
+from models.baselines import BASELINES, MODEL_KINDS, STACK, build_baseline
 from models.networks import BowingFingeringNet, MotionNet, NetConfig, preset
 
 from .data import DataError, Stats, Take, corrupt_onehot, load_split, sample_windows
@@ -61,10 +68,11 @@ def setup_distributed() -> tuple[int, int, torch.device]:
     return rank, world, device
 
 
-def build_model(stage: str, cfg: NetConfig, stats: Stats, device) -> nn.Module:
+def build_model(stage: str, cfg: NetConfig, stats: Stats, device, kind: str = STACK) -> nn.Module:
+    """The network of ``stage``; ``kind`` a baseline of :mod:`models.baselines` replaces MotionNet."""
     if stage == "bf":
         return BowingFingeringNet(cfg).to(device)
-    m = MotionNet(cfg)
+    m = MotionNet(cfg) if kind == STACK else build_baseline(kind, cfg)
     m.set_pose_stats(stats.mean_pose, stats.pose_scale)
     return m.to(device)
 
@@ -188,12 +196,15 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
 
     torch.manual_seed(a.seed + rank)
     rng = np.random.default_rng([a.seed, rank, 0 if stage == "bf" else 1])
-    model = build_model(stage, cfg, stats, device)
+    kind = getattr(a, "model", STACK)
+    model = build_model(stage, cfg, stats, device, kind)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
     ck_path = run / f"{stage}.pt"
     step = 0
     if a.resume and ck_path.exists():
         ck = load_checkpoint(ck_path, stage, cfg, map_location=device)
+        if ck.get("model_kind", STACK) != kind:
+            raise TrainError(f"{ck_path}: a {ck.get('model_kind', STACK)!r} checkpoint, --model is {kind!r}")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step = int(ck["step"])
@@ -233,7 +244,7 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
             if rank == 0:
                 row.update(validate(stage, model, val, stats, cfg, device, bf))
                 save_checkpoint(ck_path, stage, model, opt, step, cfg, stats,
-                                {"train_seconds": time.perf_counter() - t0})
+                                {"train_seconds": time.perf_counter() - t0, "model_kind": kind})
                 bar.write(f"{stage} step {step}: " + ", ".join(
                     f"{kk}={v:.4f}" for kk, v in row.items() if kk.startswith(("val", "acc"))))
         if rank == 0 and (step % 10 == 0 or "val_loss" in row):
@@ -259,7 +270,12 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
     ap.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
-    return ap.parse_args(argv)
+    ap.add_argument("--model", choices=MODEL_KINDS, default=STACK,
+                    help="stack (default): bf + motion networks; a baseline trains the motion stage only")
+    a = ap.parse_args(argv)
+    if a.model in BASELINES and a.stage == "bf":
+        ap.error(f"--model {a.model} has no bowing/fingering stage; use --stage motion or both")
+    return a
 
 
 def main(argv=None) -> int:
@@ -286,11 +302,13 @@ def main(argv=None) -> int:
         if rank == 0:
             stats_path.write_text(json.dumps(stats.to_dict()))
     if rank == 0:
-        run_cfg = {"net": cfg.to_dict(), "fps": train[0].fps, "world_size": world,
+        run_cfg = {"net": cfg.to_dict(), "fps": train[0].fps, "world_size": world, "model": a.model,
                    "args": {k: str(v) for k, v in vars(a).items()}}
         (run / "config.json").write_text(json.dumps(run_cfg, indent=2))
     log_rows: list[dict] = []
     stages = ("bf", "motion") if a.stage == "both" else (a.stage,)
+    if a.model in BASELINES:
+        stages = ("motion",)
     try:
         for stage in stages:
             train_stage(stage, a, cfg, train, val, stats, run, rank, world, device, log_rows)
@@ -308,7 +326,7 @@ def main(argv=None) -> int:
             w.writerows(rows)
         last = {s: [r for r in rows if r["stage"] == s and r.get("val_loss") not in (None, "")][-1:]
                 for s in stages}
-        summary = {"final": last, "config": cfg.to_dict()}
+        summary = {"final": last, "config": cfg.to_dict(), "model": a.model}
         (run / "log.json").write_text(json.dumps(summary, indent=2, default=str))
         for r in rows:
             r["step"] = int(r["step"])
