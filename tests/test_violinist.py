@@ -296,17 +296,28 @@ def test_left_wrist_nears_the_shoulder_in_high_positions(motions, labels):
         assert wrist_position_rho(m, labels) <= -0.3, name
 
 
+def shift_allowance(notes: list[PlayedNote], i: int) -> float:
+    """Time (s) at the end of note i that a shift (or a finger hop) to the next stopped note may take:
+    50 ms + 10 ms per semitone the hand travels."""
+    later = [n for n in notes[i + 1:] if n.finger > 0 and n.start > notes[i].start]
+    if not later:
+        return 0.0
+    d = abs(instrument.POSITION_INDEX_ST[later[0].position] - instrument.POSITION_INDEX_ST[notes[i].position])
+    return 0.05 + 0.01 * d
+
+
 def test_pressed_fingertip_on_its_stop(perf, motions):
-    """The pressing fingertip is within 1 cm of its note's stop while the note sounds (the last
-    60 ms may already belong to a shift or a finger hop to the next note)."""
+    """The pressing fingertip is within 1 cm of its note's stop while the note sounds (the note's end
+    may already belong to the shift to the next note: :func:`shift_allowance`)."""
     t = frame_times(next(iter(motions.values())).n_frames, FPS)
+    notes = sorted(perf.notes, key=lambda n: n.start)
     for name, m in motions.items():
         err = fingertip_errors(perf, m)
         assert np.mean(err < 0.01) >= 0.97, name
-        for n in perf.notes:
+        for i, n in enumerate(notes):
             if n.finger == 0:
                 continue
-            fr = np.flatnonzero((t >= n.start) & (t < n.end - 0.06))
+            fr = np.flatnonzero((t >= n.start) & (t < n.end - shift_allowance(notes, i)))
             if fr.size == 0:
                 continue
             target = instrument.string_point_world(m.violin[fr], np.full(fr.size, n.string),

@@ -83,6 +83,12 @@ class BodyPose:
     breath: np.ndarray  # (T,) −1..1 breathing phase signal
     violin: V.ViolinPose
 
+    def subset(self, idx: np.ndarray) -> BodyPose:
+        """The same body at the frames ``idx`` only."""
+        return BodyPose(joints={n: p[idx] for n, p in self.joints.items()}, chest_R=self.chest_R[idx],
+                        clavicle=self.clavicle, breath=self.breath[idx],
+                        violin=V.ViolinPose(self.violin.origin[idx], self.violin.R[idx]))
+
     def shoulder(self, side: str, protraction: np.ndarray | float = 0.0,
                  elevation: np.ndarray | float = 0.0) -> np.ndarray:
         """Shoulder joint (T, 3) m for clavicle protraction (forward) and elevation (up), rad, (T,) or ()."""

@@ -91,14 +91,19 @@ PLUCK_SIDE_M, PLUCK_UP_M = 0.012, 0.010  # finger travel of a pluck, across and 
 PAD_LIFT_M = 0.004
 
 # --------------------------------------------------------------- the hand ---
-# right hand relative to the bow frame, at the frog and at the tip; × hand length for positions
-# (solved so that every finger reaches its place on the stick at 0.5–0.75 of its length, wrist 7–8 cm
-# above the hair behind the frog; fingers slant across the stick towards the tip)
-MID_KNUCKLE_FROG, MID_KNUCKLE_TIP = np.array([-0.004, -0.150, 0.258]), np.array([0.006, -0.160, 0.282])
-HAND_F_FROG, HAND_K_FROG = np.array([0.37, -0.86, -0.35]), np.array([0.17, -0.31, 0.93])
-HAND_F_TIP, HAND_K_TIP = np.array([0.22, -0.94, -0.25]), np.array([0.10, -0.23, 0.97])
+# The hand follows the forearm: wrist flexion and deviation (rad) and forearm pronation go from their
+# frog values to their tip values along the bow; the hand is placed so that the stick lies in the grip
+# and the fingers are solved onto the stick. The initial guess (a hand fixed to the bow) was solved so
+# that every finger reaches its place on the stick at 0.5–0.75 of its length.
+MID_KNUCKLE_FROG = np.array([-0.004, -0.150, 0.258])  # × hand length, bow frame: the guess's knuckle …
+HAND_F_FROG, HAND_K_FROG = np.array([0.37, -0.86, -0.35]), np.array([0.17, -0.31, 0.93])  # … and frame
+WRIST_FLEX_FROG, WRIST_FLEX_TIP = np.deg2rad(35.0), np.deg2rad(12.0)  # + towards the palm
+WRIST_DEV_FROG, WRIST_DEV_TIP = np.deg2rad(5.0), np.deg2rad(-10.0)  # + radial (towards the thumb)
+PRONATION_TIP = np.deg2rad(20.0)  # the hand rolls onto the index finger towards the tip
+GRIP_POINT = np.array([0.010, 0.0, V.FROG_STICK_HEIGHT])  # where the stick sits in the hand, bow frame, m
+HOLD_ITERATIONS = 2  # hand ↔ elbow: the hand follows the forearm, the arm reaches for the hand
 GRIP_TARGETS = {  # fingertips on the stick/frog, bow frame, m
-    "thumb": (0.006, 0.007, 0.011), "index": (0.060, -0.010, 0.012), "middle": (0.020, -0.012, 0.006),
+    "thumb": (0.006, 0.007, 0.011), "index": (0.048, -0.010, 0.012), "middle": (0.020, -0.012, 0.006),
     "ring": (-0.004, -0.011, 0.007), "pinky": (-0.026, -0.002, 0.031),
 }
 GRIP_DIP_FLEX = {"index": 0.5, "middle": 0.45, "ring": 0.45, "pinky": 0.6}
@@ -110,8 +115,10 @@ PIZZ_INDEX_DIR = np.array([0.94, 0.0, -0.33])  # extended index, hand frame
 PIZZ_INDEX_REACH = 0.9  # share of the index length from knuckle to tip
 PIZZ_BOW_DIR = np.array([0.35, 0.45, 0.82])  # chest frame: bow held up, out to the right-front, off the head
 PIZZ_FROG_IN_HAND = np.array([0.33, -0.05, -0.12])  # frog held in the palm, hand frame × hand length
-PIZZ_CURL = {"middle": (0.40, 0.00, -0.24), "ring": (0.37, -0.08, -0.22), "pinky": (0.33, -0.15, -0.18)}
-PIZZ_THUMB_LOCAL = np.array([0.021, -0.006])  # thumb on the fingerboard's E corner: (l, h below strings)
+PIZZ_CURL = {  # the other fingers and the thumb keep holding the frog in the palm, hand frame × hand length
+    "thumb": (0.36, 0.10, -0.20), "middle": (0.40, 0.00, -0.24), "ring": (0.37, -0.08, -0.22),
+    "pinky": (0.33, -0.15, -0.18),
+}
 
 # ---------------------------------------------------------------- the arm ---
 ELBOW_BASE_RAD = np.deg2rad(38.0)  # swivel from straight down towards out-and-back
@@ -123,6 +130,8 @@ PROTRACT_MAX_RAD = np.deg2rad(22.0)  # shoulder forward when reaching towards th
 PROTRACT_START, PROTRACT_FULL = 0.80, 1.0  # share of the arm length where protraction starts / is full
 REACH_LIMIT = 0.99  # largest usable shoulder–wrist distance / arm length
 MIN_USABLE_BOW_M = 0.3  # the bow planner always has at least this much hair
+REACH_QUANTILE = 0.98  # share of the frames in which the tip contact must be reachable
+REACH_TOLERANCE_M = 0.004  # resolution of the reachable tip contact
 
 
 @dataclass
@@ -400,17 +409,83 @@ def bow_frame(vio: V.ViolinPose, sigma: np.ndarray, bridge_dist: np.ndarray, lif
     return frog, K.frame(d, u, "xz")
 
 
-def hand_on_bow(frog: np.ndarray, R_bow: np.ndarray, progress: np.ndarray, hand_length: float
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Right wrist (T, 3) m and hand frame (T, 3, 3) holding the frog; progress 0 frog … 1 tip (T,)."""
-    p = np.clip(progress, 0.0, 1.0)[:, None]
-    f = (1.0 - p) * K.normalize(HAND_F_FROG) + p * K.normalize(HAND_F_TIP)
-    k = (1.0 - p) * K.normalize(HAND_K_FROG) + p * K.normalize(HAND_K_TIP)
-    R_local = hands.hand_frame(f, k, "r")
-    knuckle = ((1.0 - p) * MID_KNUCKLE_FROG + p * MID_KNUCKLE_TIP) * hand_length
+def hand_on_bow(frog: np.ndarray, R_bow: np.ndarray, hand_length: float) -> tuple[np.ndarray, np.ndarray]:
+    """First guess of the right hand holding the frog: wrist (T, 3) m and hand frame (T, 3, 3)."""
+    T = frog.shape[0]
+    R_local = hands.hand_frame(np.broadcast_to(K.normalize(HAND_F_FROG), (T, 3)),
+                               np.broadcast_to(K.normalize(HAND_K_FROG), (T, 3)), "r")
     R = R_bow @ R_local
-    mid = frog + K.apply(R_bow, knuckle)
+    mid = frog + K.apply(R_bow, MID_KNUCKLE_FROG * hand_length)
     wrist = mid - K.apply(R, hands.knuckle_local("middle", hand_length))
+    return wrist, R
+
+
+def _grip_local(hand_length: float) -> np.ndarray:
+    """(3,) the stick's place in the hand frame, from the first-guess hold."""
+    wrist, R = hand_on_bow(np.zeros((1, 3)), np.eye(3)[None], hand_length)
+    return K.to_local(wrist, R, GRIP_POINT[None])[0]
+
+
+def hand_from_forearm(elbow: np.ndarray, wrist: np.ndarray, R_bow: np.ndarray, progress: np.ndarray
+                      ) -> np.ndarray:
+    """Right hand frame (T, 3, 3) continuing the forearm elbow → wrist with the wrist angles for
+    ``progress`` (T,) 0 frog … 1 tip; the back of the hand faces away from the stick."""
+    p = np.clip(progress, 0.0, 1.0)[:, None]
+    u = K.normalize(wrist - elbow)
+    k_ref = R_bow[:, :, 2]
+    k0 = K.normalize(k_ref - K.dot(k_ref, u)[:, None] * u)
+    r0 = np.cross(k0, u)
+    pron = PRONATION_TIP * p
+    k0, r0 = np.cos(pron) * k0 + np.sin(pron) * r0, -np.sin(pron) * k0 + np.cos(pron) * r0
+    flex = WRIST_FLEX_FROG + (WRIST_FLEX_TIP - WRIST_FLEX_FROG) * p
+    f1 = np.cos(flex) * u - np.sin(flex) * k0
+    k1 = np.sin(flex) * u + np.cos(flex) * k0
+    dev = WRIST_DEV_FROG + (WRIST_DEV_TIP - WRIST_DEV_FROG) * p
+    f2 = np.cos(dev) * f1 + np.sin(dev) * r0
+    r2 = -np.sin(dev) * f1 + np.cos(dev) * r0
+    return np.stack([f2, r2, k1], axis=-1)
+
+
+def _arm(wrist: np.ndarray, sigma: np.ndarray, progress: np.ndarray, body: BodyPose, performer: Performer
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Right shoulder, elbow and reached wrist (T, 3) m for a wrist target: the clavicle is raised for the
+    G string and protracted when the hand reaches far; the elbow's swivel rises from E to G."""
+    H = performer.height_m
+    P = performer.proportions
+    st = performer.style
+    arm = (P.upper_arm + P.forearm) * H
+    elev = SHOULDER_RAISE_RAD + (SHOULDER_RAISE_G_RAD - SHOULDER_RAISE_RAD) * sigma / 3.0
+    s0 = body.shoulder("r", 0.0, elev)
+    need = (K.norm(wrist - s0) / arm - PROTRACT_START) / (PROTRACT_FULL - PROTRACT_START)
+    shoulder = body.shoulder("r", PROTRACT_MAX_RAD * min_jerk(need), elev)
+    axis = K.normalize(wrist - shoulder)
+    down = np.array([0.0, 0.0, -1.0])
+    out = K.apply(body.chest_R, K.normalize(ELBOW_OUT))
+    d_perp = K.normalize(down - K.dot(down, axis)[:, None] * axis)
+    o_perp = out - K.dot(out, axis)[:, None] * axis
+    o_perp = K.normalize(o_perp - K.dot(o_perp, d_perp)[:, None] * d_perp)
+    swivel = (ELBOW_BASE_RAD + st.elbow_height + st.elbow_string_gain * sigma
+              + ELBOW_TIP_RAD * np.clip(progress, 0.0, 1.0))
+    pole = np.cos(swivel)[:, None] * d_perp + np.sin(swivel)[:, None] * o_perp
+    elbow, reached = K.two_bone_ik(shoulder, wrist, P.upper_arm * H, P.forearm * H, pole)
+    return shoulder, elbow, reached
+
+
+def hold_bow(frog: np.ndarray, R_bow: np.ndarray, sigma: np.ndarray, progress: np.ndarray, body: BodyPose,
+             performer: Performer) -> tuple[np.ndarray, np.ndarray]:
+    """Right wrist target (T, 3) m and hand frame (T, 3, 3) holding the bow at ``frog`` / ``R_bow``.
+
+    The hand continues the forearm (:func:`hand_from_forearm`) and is placed so that the stick lies in
+    its grip; since the forearm depends on where the hand is, hand and arm are solved in turn.
+    """
+    hl = performer.proportions.hand * performer.height_m
+    grip_world = frog + K.apply(R_bow, GRIP_POINT)
+    grip_local = _grip_local(hl)
+    wrist, R = hand_on_bow(frog, R_bow, hl)
+    for _ in range(HOLD_ITERATIONS):
+        _, elbow, reached = _arm(wrist, sigma, progress, body, performer)
+        R = hand_from_forearm(elbow, reached, R_bow, progress)
+        wrist = grip_world - K.apply(R, grip_local)
     return wrist, R
 
 
@@ -418,28 +493,34 @@ def usable_tips(body: BodyPose, performer: Performer, step: int = 8) -> np.ndarr
     """(4,) furthest contact from the frog (m) the bow arm reaches on strings E, A, D, G.
 
     Checked with the shoulder fully protracted, every ``step``-th frame of the
-    body's motion; the 98th percentile of the needed reach must stay within
-    :data:`REACH_LIMIT` of the arm's length.
+    body's motion; the :data:`REACH_QUANTILE` quantile of the needed reach must stay
+    within :data:`REACH_LIMIT` of the arm's length (bisection to :data:`REACH_TOLERANCE_M`).
     """
     H = performer.height_m
     P = performer.proportions
     arm = (P.upper_arm + P.forearm) * H
-    hl = P.hand * H
     idx = np.arange(0, body.chest_R.shape[0], step)
     n = idx.size
-    sub = V.ViolinPose(body.violin.origin[idx], body.violin.R[idx])
-    cs = np.arange(FROG_MARGIN_M + MIN_USABLE_BOW_M, TIP_LIMIT_M + 1e-9, 0.005)
-    out = np.full(V.N_STRINGS, cs[0])
+    sub = body.subset(idx)
+    out = np.zeros(V.N_STRINGS)
     for sg in range(V.N_STRINGS):
         elev = SHOULDER_RAISE_RAD + (SHOULDER_RAISE_G_RAD - SHOULDER_RAISE_RAD) * sg / 3.0
-        shoulder = body.shoulder("r", PROTRACT_MAX_RAD, elev)[idx]
-        for c in cs:
-            frog, Rb = bow_frame(sub, np.full(n, float(sg)), np.full(n, BRIDGE_NEAR_M), np.zeros(n),
-                                 np.full(n, c), performer.style.stick_tilt)
-            wrist, _ = hand_on_bow(frog, Rb, np.full(n, c / V.BOW_HAIR_LENGTH), hl)
-            if np.quantile(K.norm(wrist - shoulder), 0.98) > REACH_LIMIT * arm:
-                break
-            out[sg] = c
+        shoulder = sub.shoulder("r", PROTRACT_MAX_RAD, elev)
+        sig = np.full(n, float(sg))
+
+        def reachable(c: float, sig: np.ndarray = sig, shoulder: np.ndarray = shoulder) -> bool:
+            frog, Rb = bow_frame(sub.violin, sig, np.full(n, BRIDGE_NEAR_M), np.zeros(n), np.full(n, c),
+                                 performer.style.stick_tilt)
+            wrist, _ = hold_bow(frog, Rb, sig, np.full(n, c / V.BOW_HAIR_LENGTH), sub, performer)
+            return bool(np.quantile(K.norm(wrist - shoulder), REACH_QUANTILE) <= REACH_LIMIT * arm)
+
+        lo, hi = FROG_MARGIN_M + MIN_USABLE_BOW_M, TIP_LIMIT_M  # the needed reach grows towards the tip
+        if reachable(hi):
+            lo = hi
+        while hi - lo > REACH_TOLERANCE_M:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if reachable(mid) else (lo, mid)
+        out[sg] = lo
     return out
 
 
@@ -454,7 +535,7 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
     T = plan.contact.size
     progress = plan.contact / V.BOW_HAIR_LENGTH
     frog, Rb = bow_frame(vio, plan.sigma, plan.bridge_dist, plan.lift, plan.contact, st.stick_tilt)
-    wrist, Rh = hand_on_bow(frog, Rb, progress, hl)
+    wrist, Rh = hold_bow(frog, Rb, plan.sigma, progress, body, performer)
     # fingertip targets in the hand's own frame: blended there, they move with the hand
     grip = {f: K.to_local(wrist, Rh, frog + K.apply(Rb, np.array(v))) for f, v in GRIP_TARGETS.items()}
     d_bow = Rb[:, :, 0]
@@ -470,9 +551,6 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
         idx_mcp = hands.knuckle_local("index", hl)
         idx_tip = idx_mcp + PIZZ_INDEX_REACH * hands.finger_length("index", hl) * K.normalize(PIZZ_INDEX_DIR)
         wrist_p = pluck_pt - K.apply(Rp, idx_tip)
-        thumb_l = V.string_local(0.0, np.full(T, PIZZ_X_M - 0.015))
-        thumb_l[:, 0] = PIZZ_THUMB_LOCAL[0]
-        thumb_l[:, 2] += PIZZ_THUMB_LOCAL[1]
         frog_p = wrist_p + K.apply(Rp, PIZZ_FROG_IN_HAND * hl)
         d_p = K.apply(body.chest_R, K.normalize(PIZZ_BOW_DIR))
         ww = w[:, None]
@@ -480,8 +558,7 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
         Rh = K.blend_frames(Rh, Rp, w)
         frog = (1.0 - ww) * frog + ww * frog_p
         d_bow = K.normalize((1.0 - ww) * d_bow + ww * d_p)
-        pizz_local = {"index": K.to_local(wrist, Rh, pluck_pt),
-                      "thumb": K.to_local(wrist, Rh, vio.point(thumb_l))}
+        pizz_local = {"index": K.to_local(wrist, Rh, pluck_pt)}
         for f, loc in PIZZ_CURL.items():
             pizz_local[f] = np.broadcast_to(np.array(loc) * hl, (T, 3))
         local = {f: (1.0 - ww) * grip[f] + ww * pizz_local[f] for f in grip}
@@ -492,22 +569,7 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
     poles = {f: K.apply(Rh, GRIP_POLE) for f in ("index", "middle", "ring", "pinky")}
     poles["thumb"] = K.apply(Rh, THUMB_POLE)
 
-    # arm: clavicle raised for the G string and protracted when reaching; elbow swivel by string
-    arm = (P.upper_arm + P.forearm) * H
-    elev = SHOULDER_RAISE_RAD + (SHOULDER_RAISE_G_RAD - SHOULDER_RAISE_RAD) * plan.sigma / 3.0
-    s0 = body.shoulder("r", 0.0, elev)
-    need = (K.norm(wrist - s0) / arm - PROTRACT_START) / (PROTRACT_FULL - PROTRACT_START)
-    shoulder = body.shoulder("r", PROTRACT_MAX_RAD * min_jerk(need), elev)
-    axis = K.normalize(wrist - shoulder)
-    down = np.array([0.0, 0.0, -1.0])
-    out = K.apply(body.chest_R, K.normalize(ELBOW_OUT))
-    d_perp = K.normalize(down - K.dot(down, axis)[:, None] * axis)
-    o_perp = out - K.dot(out, axis)[:, None] * axis
-    o_perp = K.normalize(o_perp - K.dot(o_perp, d_perp)[:, None] * d_perp)
-    swivel = (ELBOW_BASE_RAD + st.elbow_height + st.elbow_string_gain * plan.sigma
-              + ELBOW_TIP_RAD * np.clip(progress, 0.0, 1.0))
-    pole = np.cos(swivel)[:, None] * d_perp + np.sin(swivel)[:, None] * o_perp
-    elbow, wrist_reached = K.two_bone_ik(shoulder, wrist, P.upper_arm * H, P.forearm * H, pole)
+    shoulder, elbow, wrist_reached = _arm(wrist, plan.sigma, progress, body, performer)
     offset = wrist_reached - wrist
     J = hands.pose_hand("r", wrist_reached, Rh, hl, {f: v + offset for f, v in targets.items()}, poles,
                         GRIP_DIP_FLEX)

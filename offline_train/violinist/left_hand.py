@@ -38,7 +38,7 @@ SHIFT_BASE_S, SHIFT_PER_ST_S = 0.06, 0.012  # shift duration = base + per semito
 SHIFT_MIN_S, SHIFT_MAX_S = 0.05, 0.20  # … within these bounds (DESIGN.md §8)
 SHIFT_FLOOR_S = 0.03  # when the notes leave less time than SHIFT_MIN_S
 SHIFT_SHARE = 0.5  # a shift takes the gap before the note plus at most this share of the previous note …
-SHIFT_STEAL_S = 0.06  # … and at most this long of it
+SHIFT_STEAL_S, SHIFT_STEAL_PER_ST_S = 0.05, 0.01  # … and at most this long of it (+ per semitone)
 STRING_MOVE_S = 0.10  # the hand's turn towards another string
 FINGER_DROP_S, FINGER_LIFT_S = 0.045, 0.05
 FINGER_HOLD_GAP_S = 0.06  # the same finger on the same stop again within this stays down
@@ -48,22 +48,31 @@ VIB_FADE_IN_S, VIB_FADE_OUT_S = 0.25, 0.06
 # ------------------------------------------------------------- geometry, m ---
 PAD_LIFT = 0.004  # fingertip joint above the free string when pressing (pad thickness − string travel)
 HOVER_LIFT = 0.013  # idle fingers above the strings
-ANCHOR_OUT = 0.010  # index knuckle outside the neck's E edge
-ANCHOR_BACK = 0.016  # index knuckle towards the nut from the index stop
-ANCHOR_BELOW = 0.015  # index knuckle below the string plane
-ANCHOR_STRING_UP = 0.009  # index knuckle rises per string towards G (the hand wraps further over)
-HIGH_START_X, HIGH_END_X = 0.085, 0.185  # hand turns over the violin's shoulder between these (from the nut)
-HIGH_ANCHOR_UP = 0.010  # the knuckles rise over the fingerboard in high positions
-HIGH_ANCHOR_OUT = 0.006
+ANCHOR_OUT = 0.0176  # index knuckle outside the neck's E edge
+ANCHOR_BACK = 0.0107  # index knuckle towards the nut from the index stop
+ANCHOR_BELOW = 0.0090  # index knuckle below the string plane
+ANCHOR_STRING_UP = 0.0  # index knuckle rises per string towards G (the hand wraps further over)
+# high positions (distances of the hand from the nut, m): the hand first turns so the wrist swings out round
+# the upper bout's rib, then the knuckles rise over the bout
+TURN_START_X, TURN_END_X = 0.049, 0.147
+RISE_START_X, RISE_END_X = 0.076, 0.133
+HIGH_ANCHOR_UP = 0.049  # the knuckles rise over the fingerboard in high positions
+HIGH_ANCHOR_OUT = 0.0013
 # hand orientation in violin-local (l, s, h) coordinates: finger direction and the knuckle line
-# (pinky → index): in low positions the knuckles run along the neck, slanting away from it
-HAND_F_LOW, HAND_R_LOW = np.array([-0.30, 0.20, 0.95]), np.array([0.0, 1.0, 0.0])
-HAND_F_HIGH, HAND_R_HIGH = np.array([-0.85, 0.10, 0.70]), np.array([0.0, 1.0, 0.0])
-HAND_STRING_TURN_RAD = np.deg2rad(8.0)  # hand turns about the neck per string towards G
+# (pinky → index) before the lean below. These, the anchor offsets and the high-position ranges above were
+# fitted together so that, for 1.55–1.90 m performers in every position and on every string, the fingers
+# reach their stops at 0.25–0.96 of their length, the wrist deviates < 18° and bends < 35°, no joint enters
+# the neck, and the palm meets the upper bout's rib by < 1 cm in high positions.
+HAND_F_LOW, HAND_R_LOW = np.array([-0.117, 0.20, 0.95]), np.array([0.0, 1.0, 0.0])
+HAND_F_HIGH, HAND_R_HIGH = np.array([-1.095, 0.10, 0.70]), np.array([0.0, 1.0, 0.0])
+# fingers leaned towards the scroll in the palm's plane, in line with the forearm that comes up from
+# under the violin (the wrist stays nearly straight)
+HAND_LEAN_LOW_RAD, HAND_LEAN_HIGH_RAD = np.deg2rad(36.3), np.deg2rad(42.5)
+HAND_STRING_TURN_RAD = np.deg2rad(1.2)  # hand turns about the neck per string towards G
 THUMB_BELOW = 0.013  # thumb tip below the string plane, on the G side of the neck …
 THUMB_PAD = 0.007  # … its joint this far off the neck's side (the pad between)
 THUMB_AHEAD = 0.004  # thumb tip towards the scroll from the index knuckle
-THUMB_HIGH = np.array([-0.006, 0.0, -0.034])  # high positions: under the neck at the heel (l, Δs, h)
+THUMB_HIGH = np.array([-0.006, 0.0, -0.038])  # high positions: under the neck at the heel (l, Δs, h)
 DIP_FLEX = {"index": 0.35, "middle": 0.35, "ring": 0.35, "pinky": 0.30}
 FINGER_POLE_F, FINGER_POLE_K = 1.0, 0.6  # finger knuckles bulge up (f) and out (k)
 THUMB_POLE = np.array([-0.8, 0.3, 0.3])  # in hand-frame (f, r, k) coordinates
@@ -107,7 +116,8 @@ def _shift_durations(starts: np.ndarray, prev_ends: np.ndarray, prev_starts: np.
     gap = np.maximum(starts - prev_ends, 0.0)
     known = np.isfinite(prev_starts)
     prev_dur = np.where(known, np.where(known, prev_ends, 0.0) - np.where(known, prev_starts, 0.0), np.inf)
-    steal = np.minimum(SHIFT_STEAL_S, SHIFT_SHARE * np.maximum(prev_dur, 0.0))
+    steal = np.minimum(SHIFT_STEAL_S + SHIFT_STEAL_PER_ST_S * np.abs(delta_st),
+                       SHIFT_SHARE * np.maximum(prev_dur, 0.0))
     return np.maximum(np.minimum(want, gap + steal), SHIFT_FLOOR_S)
 
 
@@ -230,16 +240,21 @@ def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray,
 
     Returns (index knuckle (T, 3) m, hand frame (T, 3, 3), high-position weight (T,)).
     """
-    hp = min_jerk((x_hand - HIGH_START_X) / (HIGH_END_X - HIGH_START_X))
+    hp = min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))
+    rise = min_jerk((x_hand - RISE_START_X) / (RISE_END_X - RISE_START_X))
     f = (1.0 - hp)[:, None] * K.normalize(HAND_F_LOW) + hp[:, None] * K.normalize(HAND_F_HIGH)
     r = (1.0 - hp)[:, None] * K.normalize(HAND_R_LOW) + hp[:, None] * K.normalize(HAND_R_HIGH)
     turn = K.rot_y(-HAND_STRING_TURN_RAD * (sigma - 1.5))  # about the neck (local y); G: fingers further over
     R = hands.hand_frame_fr(K.apply(turn, f), K.apply(turn, r), "l")
+    lean = ((1.0 - hp) * HAND_LEAN_LOW_RAD + hp * HAND_LEAN_HIGH_RAD)[:, None]
+    f_l = np.cos(lean) * R[:, :, 0] + np.sin(lean) * R[:, :, 1]
+    r_l = -np.sin(lean) * R[:, :, 0] + np.cos(lean) * R[:, :, 1]
+    R = np.stack([f_l, r_l, R[:, :, 2]], axis=-1)
     x_stop = np.clip(x_hand, 0.0, V.STRING_LENGTH)
     knuckle = np.stack([
-        _neck_half_width(x_stop) + ANCHOR_OUT + HIGH_ANCHOR_OUT * hp,
+        _neck_half_width(x_stop) + ANCHOR_OUT + HIGH_ANCHOR_OUT * rise,
         V.NUT_S - x_stop + ANCHOR_BACK,
-        (V.string_local(1.5, x_stop)[..., 2] - ANCHOR_BELOW + HIGH_ANCHOR_UP * hp
+        (V.string_local(1.5, x_stop)[..., 2] - ANCHOR_BELOW + HIGH_ANCHOR_UP * rise
          + ANCHOR_STRING_UP * (sigma - 1.5)),
     ], axis=-1)
     return knuckle, R, hp
