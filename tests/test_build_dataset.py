@@ -65,6 +65,13 @@ def test_file_contract(built):
             assert np.any(np.all(z["labels"] == L.NONE_ROW, axis=1))
 
 
+def _rho(a, b):
+    """Spearman rho, or None where it is undefined (a piece played on one string or in one position)."""
+    if len(np.unique(a)) < 2:
+        return None
+    return spearmanr(a, b).statistic
+
+
 def _invariants(z):
     j = z["joints"].astype(np.float64)
     fps = int(z["fps"])
@@ -79,23 +86,31 @@ def _invariants(z):
     moving = bowed & (np.abs(vx) > 0.02)
     agree = np.mean(np.sign(vx[moving]) == np.where(lab[moving, 0] == L.DOWN, 1, -1))
     # elbow height vs string (E=0 … G=3) over bowed frames
-    rho_elbow = spearmanr(lab[bowed, 1], j[bowed, S.INDEX["r_elbow"], 2]).statistic
+    rho_elbow = _rho(lab[bowed, 1], j[bowed, S.INDEX["r_elbow"], 2])
     # left wrist to left shoulder vs position over pressed frames
     pressed = (lab[:, 2] != L.OPEN) & (lab[:, 2] != L.NONE["finger"])
     dist = np.linalg.norm(j[:, S.INDEX["l_wrist"]] - j[:, S.INDEX["l_shoulder"]], axis=-1)
-    rho_pos = spearmanr(lab[pressed, 3], dist[pressed]).statistic
+    rho_pos = _rho(lab[pressed, 3], dist[pressed])
     return bone_dev, speed, agree, rho_elbow, rho_pos
 
 
 def test_motion_invariants_on_every_built_piece(built):
+    defined = {"string": 0, "position": 0}
     for f in _files(built):
         with np.load(f) as z:
             bone_dev, speed, agree, rho_elbow, rho_pos = _invariants(z)
         assert bone_dev <= 1e-4, f"{f.name}: bone length varies by {bone_dev * 1000:.3f} mm"
         assert speed <= 8.0, f"{f.name}: a joint moves at {speed:.2f} m/s"
         assert agree >= 0.90, f"{f.name}: right wrist x velocity agrees with the bow on {agree:.1%}"
-        assert rho_elbow >= 0.3, f"{f.name}: elbow height vs string rho = {rho_elbow:.2f}"
-        assert rho_pos <= -0.3, f"{f.name}: wrist-shoulder distance vs position rho = {rho_pos:.2f}"
+        if rho_elbow is not None:
+            defined["string"] += 1
+            assert rho_elbow >= 0.3, f"{f.name}: elbow height vs string rho = {rho_elbow:.2f}"
+        if rho_pos is not None:
+            defined["position"] += 1
+            assert rho_pos <= -0.3, f"{f.name}: wrist-shoulder distance vs position rho = {rho_pos:.2f}"
+    # the first three YTVF pieces use all four strings and (but for the Minuet, in 1st position only)
+    # several positions, so both correlations are checked on real pieces
+    assert defined["string"] >= 3 and defined["position"] >= 2, defined
 
 
 def test_split_is_deterministic_and_by_piece():
