@@ -48,27 +48,28 @@ VIB_FADE_IN_S, VIB_FADE_OUT_S = 0.25, 0.06
 # ------------------------------------------------------------- geometry, m ---
 PAD_LIFT = 0.004  # fingertip joint above the free string when pressing (pad thickness − string travel)
 HOVER_LIFT = 0.013  # idle fingers above the strings
-ANCHOR_OUT = 0.0176  # index knuckle outside the neck's E edge
-ANCHOR_BACK = 0.0107  # index knuckle towards the nut from the index stop
-ANCHOR_BELOW = 0.0090  # index knuckle below the string plane
-ANCHOR_STRING_UP = 0.0  # index knuckle rises per string towards G (the hand wraps further over)
+ANCHOR_OUT = 0.0220  # index knuckle outside the neck's E edge
+ANCHOR_BACK = 0.0126  # index knuckle towards the nut from the index stop
+ANCHOR_BELOW = 0.0  # index knuckle below the string plane
+ANCHOR_STRING_UP = 0.0003  # index knuckle rises per string towards G (the hand wraps further over)
 # high positions (distances of the hand from the nut, m): the hand first turns so the wrist swings out round
 # the upper bout's rib, then the knuckles rise over the bout
-TURN_START_X, TURN_END_X = 0.049, 0.147
-RISE_START_X, RISE_END_X = 0.076, 0.133
-HIGH_ANCHOR_UP = 0.049  # the knuckles rise over the fingerboard in high positions
-HIGH_ANCHOR_OUT = 0.0013
+TURN_START_X, TURN_END_X = 0.030, 0.109
+RISE_START_X, RISE_END_X = 0.068, 0.135
+HIGH_ANCHOR_UP = 0.040  # the knuckles rise over the fingerboard in high positions
+HIGH_ANCHOR_OUT = 0.0
 # hand orientation in violin-local (l, s, h) coordinates: finger direction and the knuckle line
 # (pinky → index) before the lean below. These, the anchor offsets and the high-position ranges above were
 # fitted together so that, for 1.55–1.90 m performers in every position and on every string, the fingers
-# reach their stops at 0.25–0.96 of their length, the wrist deviates < 18° and bends < 35°, no joint enters
-# the neck, and the palm meets the upper bout's rib by < 1 cm in high positions.
-HAND_F_LOW, HAND_R_LOW = np.array([-0.117, 0.20, 0.95]), np.array([0.0, 1.0, 0.0])
-HAND_F_HIGH, HAND_R_HIGH = np.array([-1.095, 0.10, 0.70]), np.array([0.0, 1.0, 0.0])
+# reach their stops at 0.27–0.97 of their length, the wrist deviates < 20° and bends < 38°, no joint enters
+# the neck, the palm meets the upper bout's rib by ≈ 1 cm at most in high positions, and the wrist comes
+# ≥ 6 mm closer to the shoulder with every position up to the 9th.
+HAND_F_LOW, HAND_R_LOW = np.array([-0.363, 0.20, 0.95]), np.array([0.0, 1.0, 0.0])
+HAND_F_HIGH, HAND_R_HIGH = np.array([-1.100, 0.10, 0.70]), np.array([0.0, 1.0, 0.0])
 # fingers leaned towards the scroll in the palm's plane, in line with the forearm that comes up from
 # under the violin (the wrist stays nearly straight)
-HAND_LEAN_LOW_RAD, HAND_LEAN_HIGH_RAD = np.deg2rad(36.3), np.deg2rad(42.5)
-HAND_STRING_TURN_RAD = np.deg2rad(1.2)  # hand turns about the neck per string towards G
+HAND_LEAN_LOW_RAD, HAND_LEAN_HIGH_RAD = np.deg2rad(33.2), np.deg2rad(48.8)
+HAND_STRING_TURN_RAD = np.deg2rad(3.0)  # hand turns about the neck per string towards G
 THUMB_BELOW = 0.013  # thumb tip below the string plane, on the G side of the neck …
 THUMB_PAD = 0.007  # … its joint this far off the neck's side (the pad between)
 THUMB_AHEAD = 0.004  # thumb tip towards the scroll from the index knuckle
