@@ -406,6 +406,41 @@ def test_violin_hold(motions):
         assert np.abs(rel - rel.mean(axis=0)).max() < 0.04, name
 
 
+def test_nothing_passes_through_the_violin(motions):
+    """The hair lies on the strings, never in the wood; the hands touch the instrument but do not enter it
+    (joint centres may come a few mm into the outline where the palm rests against the rib)."""
+    for name, m in motions.items():
+        joints, bow = local_points(m)
+        u = np.linspace(0.0, 1.0, 60)
+        hair = bow[:, :1] + u[None, :, None] * (bow[:, 1:] - bow[:, :1])
+        body, neck = instrument.penetration(hair)
+        assert body.max() < 0.001 and neck.max() < 0.001, name
+        body, neck = instrument.penetration(joints[:, 12:36])  # right hand
+        assert body.max() < 0.002 and neck.max() < 0.002, name
+        body, neck = instrument.penetration(joints[:, 39:63])  # left hand
+        assert neck.max() < 0.002 and body.max() < 0.008, name
+
+
+def test_violin_rests_on_the_collarbone(motions):
+    """Between jaw and shoulder: the back of the violin lies over the inner half of the left collarbone,
+    at most a shoulder rest's height above it."""
+    for name, m in motions.items():
+        vp = instrument.violin_pose_from_points(m.violin)
+        ls, ss = np.meshgrid(np.linspace(-0.1, 0.1, 41), np.linspace(0.0, 0.2, 41))
+        back = np.stack([ls.ravel(), ss.ravel(), np.full(ls.size, -instrument.RIB_HEIGHT)], axis=1)
+        fr = np.arange(0, m.n_frames, 25)
+        pts = K.rigid(vp.origin[fr], vp.R[fr], back)
+        collar = m.joints[fr, S.INDEX["l_collar"]].astype(float)
+        shoulder = m.joints[fr, S.INDEX["l_shoulder"]].astype(float)
+        for u in (0.25, 0.5):
+            c = (1 - u) * collar + u * shoulder
+            d = np.linalg.norm(pts[:, :, :2] - c[:, None, :2], axis=-1)
+            k = d.argmin(axis=1)
+            assert np.all(d[np.arange(fr.size), k] < 0.01), name  # the violin is above this point …
+            gap = pts[np.arange(fr.size), k, 2] - c[:, 2]
+            assert np.all((gap > 0.0) & (gap < 0.07)), (name, u, gap.min(), gap.max())  # … resting on it
+
+
 def test_standing_body(motions):
     for name, m in motions.items():
         H = PERFORMERS[name].height_m

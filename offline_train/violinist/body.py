@@ -65,7 +65,6 @@ BREATH_HZ_SPREAD = 0.15  # ± fraction: the breath rate drifts
 HEAD_NOD_RAD = np.deg2rad(10.0)  # head pitched down onto the violin
 HEAD_MOTION_RAD = 0.012  # small independent head motion
 VIOLIN_MOTION_RAD = np.deg2rad(1.8)  # scroll rises and falls with the phrase
-LEFT_COLLAR_RAISE_RAD = np.deg2rad(6.0)  # the left shoulder lifts a little under the violin
 
 
 @dataclass

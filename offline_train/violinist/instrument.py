@@ -45,12 +45,17 @@ NECK_HALF_WIDTH_NUT = 0.0118  # half the neck's width at the nut (23.5 mm) …
 NECK_HALF_WIDTH_HEEL = 0.0135  # … and where it meets the body (27 mm)
 NECK_DEPTH_NUT = 0.019  # fingerboard surface to the back of the neck, at the nut …
 NECK_DEPTH_HEEL = 0.023  # … and at the heel
-UPPER_BOUT_HALF_WIDTH = 0.083
-LOWER_BOUT_HALF_WIDTH = 0.102
+FINGERBOARD_HALF_WIDTH_END = 0.021  # the fingerboard widens to 42 mm at its end …
+FINGERBOARD_THICKNESS = 0.006  # … where it stands free over the body
+STRING_CLEARANCE_NUT, STRING_CLEARANCE_END = 0.0005, 0.005  # string above the fingerboard
+TOP_ARCH = 0.012  # the top's arching above the rim plane
 RIB_HEIGHT = 0.031  # depth of the body from the top's rim to the back's rim
+BODY_OUTLINE = np.array([  # (distance from the endpin along the body, half width), m
+    (0.0, 0.0), (0.015, 0.068), (0.065, 0.101), (0.125, 0.094), (0.152, 0.070), (0.185, 0.055),
+    (0.218, 0.072), (0.280, 0.083), (0.328, 0.064), (0.356, 0.0),
+])
 CHINREST_LOCAL = np.array([-0.045, 0.040, 0.030])  # chin cup centre (l, s, h): lower bout, G side
 N_STRINGS = 4
-E_STRING, G_STRING = 0, 3
 
 # points reported per frame, in this order (DESIGN.md/preview: scroll, nut, bridge, endpin)
 VIOLIN_POINT_NAMES = ("scroll", "nut", "bridge", "endpin")
@@ -65,7 +70,7 @@ VIOLIN_POINTS_LOCAL = np.array([  # (l, s, h)
 BOW_LENGTH = 0.75
 BOW_HAIR_LENGTH = 0.65  # frog end of the hair → tip end
 FROG_STICK_HEIGHT = 0.019  # hair → stick axis at the frog
-BOW_POINT_NAMES = ("frog", "tip")
+BOW_POINT_NAMES = ("frog", "tip")  # the two ends of the hair, reported per frame in this order
 
 # --------------------------------------------------- left hand positions, semitones ---
 # index finger of position 1st..12th above the open string: the fingering planner's table
@@ -106,6 +111,38 @@ def _spacing(x: np.ndarray) -> np.ndarray:
 def _string_height(x: np.ndarray) -> np.ndarray:
     f = np.clip(x / STRING_LENGTH, 0.0, 1.0)
     return STRING_HEIGHT_NUT + (STRING_HEIGHT_BRIDGE - STRING_HEIGHT_NUT) * f
+
+
+def neck_half_width(x: np.ndarray | float) -> np.ndarray:
+    """Half the neck's width (m) at x m from the nut (constant beyond the heel)."""
+    f = np.clip(np.asarray(x, dtype=np.float64) / NECK_HEEL_X, 0.0, 1.0)
+    return NECK_HALF_WIDTH_NUT + (NECK_HALF_WIDTH_HEEL - NECK_HALF_WIDTH_NUT) * f
+
+
+def penetration(local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How deep violin-local points (..., 3) (l, s, h) lie inside the instrument, m (negative: outside).
+
+    Returns (body, neck): the body as a box under the top's arch within the outline; the neck and the
+    fingerboard (the neck down to the heel, the fingerboard on over the body) under the strings.
+    """
+    q = np.asarray(local, dtype=np.float64)
+    l, s, h = q[..., 0], q[..., 1], q[..., 2]
+    hw = np.interp(s, BODY_OUTLINE[:, 0], BODY_OUTLINE[:, 1], left=0.0, right=0.0)
+    body = np.minimum.reduce([hw - np.abs(l), TOP_ARCH - h, h + RIB_HEIGHT])
+    body = np.where((s > 0.0) & (s < BODY_LENGTH), body, -1.0)
+    x = NUT_S - s
+    xc = np.clip(x, 0.0, STRING_LENGTH)
+    f = np.clip(xc / FINGERBOARD_LENGTH, 0.0, 1.0)
+    board = _string_height(xc) - (STRING_CLEARANCE_NUT + (STRING_CLEARANCE_END - STRING_CLEARANCE_NUT) * f)
+    on_neck = x <= NECK_HEEL_X
+    width = np.where(on_neck, neck_half_width(xc),
+                     NECK_HALF_WIDTH_HEEL + (FINGERBOARD_HALF_WIDTH_END - NECK_HALF_WIDTH_HEEL)
+                     * np.clip((xc - NECK_HEEL_X) / (FINGERBOARD_LENGTH - NECK_HEEL_X), 0.0, 1.0))
+    neck_depth = NECK_DEPTH_NUT + (NECK_DEPTH_HEEL - NECK_DEPTH_NUT) * np.clip(xc / NECK_HEEL_X, 0.0, 1.0)
+    depth = np.where(on_neck, neck_depth, FINGERBOARD_THICKNESS)
+    neck = np.minimum.reduce([width - np.abs(l), board - h, h - (board - depth)])
+    neck = np.where((x >= 0.0) & (x <= FINGERBOARD_LENGTH), neck, -1.0)
+    return body, neck
 
 
 def string_angle(sigma: np.ndarray | float) -> np.ndarray:

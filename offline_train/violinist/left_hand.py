@@ -231,11 +231,6 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
                     vib_m=vib_m)
 
 
-def _neck_half_width(x: np.ndarray) -> np.ndarray:
-    f = np.clip(x / V.NECK_HEEL_X, 0.0, 1.0)
-    return V.NECK_HALF_WIDTH_NUT + (V.NECK_HALF_WIDTH_HEEL - V.NECK_HALF_WIDTH_NUT) * f
-
-
 def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left-hand frame in violin-local coordinates for hand place x (T,) m from the nut and string level (T,).
 
@@ -253,7 +248,7 @@ def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray,
     R = np.stack([f_l, r_l, R[:, :, 2]], axis=-1)
     x_stop = np.clip(x_hand, 0.0, V.STRING_LENGTH)
     knuckle = np.stack([
-        _neck_half_width(x_stop) + ANCHOR_OUT + HIGH_ANCHOR_OUT * rise,
+        V.neck_half_width(x_stop) + ANCHOR_OUT + HIGH_ANCHOR_OUT * rise,
         V.NUT_S - x_stop + ANCHOR_BACK,
         (V.string_local(1.5, x_stop)[..., 2] - ANCHOR_BELOW + HIGH_ANCHOR_UP * rise
          + ANCHOR_STRING_UP * (sigma - 1.5)),
@@ -287,7 +282,7 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
         poles[name] = FINGER_POLE_F * R_world[:, :, 0] + FINGER_POLE_K * R_world[:, :, 2]
     x_t = np.clip(x_hand, 0.0, V.STRING_LENGTH)
     thumb_low = np.stack([
-        -_neck_half_width(x_t) - THUMB_PAD,
+        -V.neck_half_width(x_t) - THUMB_PAD,
         V.NUT_S - x_t + ANCHOR_BACK + THUMB_AHEAD,
         V.string_local(1.5, x_t)[..., 2] - THUMB_BELOW,
     ], axis=-1)

@@ -28,10 +28,6 @@ PART_COLOURS = (  # (first joint, last joint + 1, colour): DESIGN.md §5 ranges
     (0, 9, "#444444"), (9, 13, "#d62728"), (13, 36, "#ff7f0e"), (36, 40, "#1f77b4"), (40, 63, "#17becf"),
     (63, 75, "#7f7f7f"),
 )
-OUTLINE = np.array([  # violin body half-widths (distance from the endpin, half width), m
-    (0.0, 0.0), (0.015, 0.068), (0.065, 0.101), (0.125, 0.094), (0.152, 0.070), (0.185, 0.055),
-    (0.218, 0.072), (0.280, 0.083), (0.328, 0.064), (0.356, 0.0),
-])
 CLOSE_HALF_SPAN_M = 0.42
 
 
@@ -68,7 +64,7 @@ def draw(joints: np.ndarray, violin: np.ndarray, bow: np.ndarray, frames: list[i
         o, R = vp.origin[r:r + 1], vp.R[r:r + 1]
         strings = [K.rigid(o, R, V.string_local(np.full(2, float(s)), np.array([0.0, V.STRING_LENGTH])))[0]
                    for s in range(4)]
-        prof = np.concatenate([OUTLINE, OUTLINE[::-1] * [1, -1]])
+        prof = np.concatenate([V.BODY_OUTLINE, V.BODY_OUTLINE[::-1] * [1, -1]])
         body = K.rigid(o, R, np.column_stack([prof[:, 1], prof[:, 0], np.zeros(len(prof))]))[0]
         b_fr = np.asarray(bow, dtype=np.float64)[fr]
         bx = K.normalize(b_fr[1] - b_fr[0])
