@@ -506,17 +506,19 @@ def test_vibrato_oscillates_the_fingertip(perf, motions):
     long = [n for n in perf.notes
             if n.vibrato_rate > 0 and n.finger > 0 and n.chord == 0 and n.duration > 1.0]
     assert len(long) >= 5
+    width = PERFORMERS["emil"].style.vibrato_width
     for n in long:
         fr = np.flatnonzero((t >= n.start + n.vibrato_onset + 0.3) & (t < n.end - 0.1))
-        for j in (S.LEFT_TIPS[n.finger], S.INDEX["l_wrist"]):
+        # the pitch's distance along the string: the fingertip follows it, the hand swings by the width
+        stop = instrument.stop_distance(n.pitch - OPEN[n.string])
+        want = n.vibrato_depth * instrument.metres_per_semitone(stop)
+        for j, scale in ((S.LEFT_TIPS[n.finger], 1.0), (S.INDEX["l_wrist"], width)):
             s = loc[fr, j, 1] - loc[fr, j, 1].mean()
             spec = np.abs(np.fft.rfft(s * np.hanning(s.size), n=8 * s.size))
             f = np.fft.rfftfreq(8 * s.size, 1 / FPS)
             assert abs(f[np.argmax(spec)] - n.vibrato_rate) < 0.5, n
-        amp = np.sqrt(2) * s.std()
-        want = n.vibrato_depth * PERFORMERS["emil"].style.vibrato_width * instrument.metres_per_semitone(
-            instrument.stop_distance(n.pitch - OPEN[n.string]))
-        assert 0.5 * want < amp < 1.5 * want and 0.0005 < amp < 0.008, (n, amp, want)
+            amp = np.sqrt(2) * s.std()
+            assert 0.8 * scale * want < amp < 1.2 * scale * want and 0.0005 < amp < 0.008, (n, j, amp, want)
 
 
 def test_rests_show_a_ready_pose(perf, motions):

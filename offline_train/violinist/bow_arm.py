@@ -13,10 +13,12 @@ bow change. String level (bow-plane angle), sounding point (1–5 cm from the
 bridge), lift and pizzicato are keyframed signals.
 
 Posing (:func:`pose_right`) turns the plan into the bow's world position on
-the violin, the right hand's frame rigidly holding the frog (its grip turning
-a little from frog to tip), the fingers by IK onto the stick, and the arm by
-two-bone IK from the shoulder (protracted when the hand reaches far) with an
-elbow swivel that rises from the E to the G string.
+the violin. The right hand continues the forearm with wrist angles that go from
+flexed at the frog to flatter and pronated at the tip, placed so the stick lies
+in its grip (:func:`hold_bow`); the fingers are solved by IK onto the stick; the
+arm by two-bone IK from the shoulder (protracted when the hand reaches far) with
+an elbow swivel that rises from the E to the G string. The furthest contact the
+arm can reach on each string bounds the bow planner (:func:`usable_tips`).
 
 Bow frame (columns x, y, z): x along the hair from frog to tip, y towards the
 player (the bridge side of the stick), z from the hair towards the stick.
@@ -409,7 +411,8 @@ def bow_frame(vio: V.ViolinPose, sigma: np.ndarray, bridge_dist: np.ndarray, lif
     return frog, K.frame(d, u, "xz")
 
 
-def hand_on_bow(frog: np.ndarray, R_bow: np.ndarray, hand_length: float) -> tuple[np.ndarray, np.ndarray]:
+def hand_on_bow(frog: np.ndarray, R_bow: np.ndarray, hand_length: float
+                ) -> tuple[np.ndarray, np.ndarray]:
     """First guess of the right hand holding the frog: wrist (T, 3) m and hand frame (T, 3, 3)."""
     T = frog.shape[0]
     R_local = hands.hand_frame(np.broadcast_to(K.normalize(HAND_F_FROG), (T, 3)),

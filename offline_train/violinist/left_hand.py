@@ -6,10 +6,15 @@ the fingering planner's table, :data:`instrument.POSITION_INDEX_ST`), and the
 hand turns over the violin's shoulder in high positions. Every finger is
 solved by IK to a target: the pressed finger's pad on the string at the note's
 stop ``L·(1 − 2^(−n/12))``, the others hovering over their places in the
-position. Shifts are min-jerk moves of 50–200 ms that arrive on the new note;
-vibrato moves the pressed fingertip and the wrist along the string by the
-note's pitch deviation in metres. The elbow (two-bone IK) swings to the right
-under the violin for lower strings and higher positions.
+position. Shifts are min-jerk moves of 50–200 ms that arrive on the new note
+(using the gap before it and at most 50 ms + 10 ms per semitone of the note
+before; 30 ms where fast notes leave no more). Vibrato moves the pressed
+fingertip along the string by exactly the note's pitch deviation in metres,
+``depth · w(t) · sin(2π · rate · (t − start − vibrato_onset))`` semitones
+(+ sharper, towards the bridge; ``w`` the audio renderer's envelope), and the
+hand and wrist with it, scaled by the performer's vibrato width. The elbow
+(two-bone IK) swings to the right under the violin for lower strings and higher
+positions.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import numpy as np
 
 from models import labels as L
 from offline_train.planner import ARTIFICIAL_HARMONIC_ST, ARTIFICIAL_TOUCH_ST, NATURAL_HARMONIC_TOUCH_ST
+from offline_train.render import VIBRATO_FADE_IN_S, VIBRATO_FADE_OUT_S
 
 from . import hands
 from . import instrument as V
@@ -43,7 +49,7 @@ STRING_MOVE_S = 0.10  # the hand's turn towards another string
 FINGER_DROP_S, FINGER_LIFT_S = 0.045, 0.05
 FINGER_HOLD_GAP_S = 0.06  # the same finger on the same stop again within this stays down
 FINGER_HOP_DEPTH = 0.55  # the same finger to another string without a gap: lifts to this press weight
-VIB_FADE_IN_S, VIB_FADE_OUT_S = 0.25, 0.06
+# vibrato: the audio renderer's fades (offline_train.render), so the fingertip follows the sounding pitch
 
 # ------------------------------------------------------------- geometry, m ---
 PAD_LIFT = 0.004  # fingertip joint above the free string when pressing (pad thickness − string travel)
@@ -94,7 +100,12 @@ class LeftPlan:
     press: np.ndarray  # (T, 4) press weight of fingers 1..4 (1 = on the string)
     loc_st: np.ndarray  # (T, 4) where each finger presses, semitones above the open string
     loc_sigma: np.ndarray  # (T, 4) on which string level
-    vib_m: np.ndarray  # (T,) vibrato displacement along the string, m (+ towards the bridge)
+    vib_m: np.ndarray  # (T,) the pressed fingertip's vibrato along the string, m (+ towards the bridge)
+
+
+def _raised_cosine(u: np.ndarray) -> np.ndarray:
+    x = np.clip(u, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * x)
 
 
 def stop_semitones(tab: NoteTable) -> np.ndarray:
@@ -223,8 +234,9 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
         if b <= a:
             continue
         tt = t[a:b] - tab.start[i] - tab.vib_onset[i]
-        env = min_jerk(tt / VIB_FADE_IN_S) * min_jerk((tab.end[i] - t[a:b]) / VIB_FADE_OUT_S)
-        dev_st = st.vibrato_width * tab.vib_depth[i] * env * np.sin(2.0 * np.pi * tab.vib_rate[i] * tt)
+        env = _raised_cosine(tt / VIBRATO_FADE_IN_S)
+        env *= _raised_cosine((tab.end[i] - t[a:b]) / VIBRATO_FADE_OUT_S)
+        dev_st = tab.vib_depth[i] * env * np.sin(2.0 * np.pi * tab.vib_rate[i] * tt)
         m = dev_st * V.metres_per_semitone(V.stop_distance(stop_st[i]))
         vib_m[a:b] = np.where(np.abs(m) > np.abs(vib_m[a:b]), m, vib_m[a:b])
     return LeftPlan(hand_st=hand_st, hand_sigma=hand_sigma, press=press, loc_st=loc_st, loc_sigma=loc_sigma,
@@ -263,7 +275,9 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
     st = performer.style
     hl = P.hand * H
     vio = body.violin
-    x_hand = V.stop_distance(plan.hand_st) + plan.vib_m
+    # the fingertip rolls through exactly the pitch's distance; the hand swings round it by the style's width
+    hand_vib = st.vibrato_width * plan.vib_m
+    x_hand = V.stop_distance(plan.hand_st) + hand_vib
     knuckle_l, R_l, hp = hand_frame_local(x_hand, plan.hand_sigma)
     R_world = vio.R @ R_l
     knuckle = vio.point(knuckle_l)
@@ -276,7 +290,7 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
         w = plan.press[:, f - 1]
         x_press = V.stop_distance(plan.loc_st[:, f - 1]) + plan.vib_m * (w > 0)
         pressed = vio.string_point(plan.loc_sigma[:, f - 1], x_press, PAD_LIFT)
-        x_idle = V.stop_distance(plan.hand_st + V.FINGER_NOMINAL_ST[f]) + plan.vib_m
+        x_idle = V.stop_distance(plan.hand_st + V.FINGER_NOMINAL_ST[f]) + hand_vib
         idle = vio.string_point(plan.hand_sigma, x_idle, HOVER_LIFT)
         targets[name] = w[:, None] * pressed + (1.0 - w)[:, None] * idle
         poles[name] = FINGER_POLE_F * R_world[:, :, 0] + FINGER_POLE_K * R_world[:, :, 2]

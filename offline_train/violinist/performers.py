@@ -64,7 +64,7 @@ class Style:
     violin_pitch: float = np.deg2rad(6.0)  # scroll up from horizontal
     head_tilt: float = np.deg2rad(17.0)  # head tilted to the left onto the chinrest
     head_turn: float = np.deg2rad(22.0)  # head turned to the left, along the violin
-    vibrato_width: float = 1.0  # scale of the vibrato amplitude
+    vibrato_width: float = 1.0  # the hand's vibrato swing / the fingertip's (which follows the pitch exactly)
     shift_time: float = 1.0  # scale of shift durations
     stance: float = 1.0  # scale of the distance between the feet
 
