@@ -18,6 +18,7 @@ call describe the frames ``k`` frames before the newest input frames.
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import torch
@@ -159,9 +160,13 @@ def export_onnx(stack: StreamingStack, path: str, md: dict[str, str]) -> None:
     in_names = ["mel"] + [f"in_state_{s}" for s, _ in stack.specs]
     out_names = list(L.HEADS) + ["joints"] + [f"out_state_{s}" for s, _ in stack.specs]
     dyn = {"mel": {1: "n"}, "joints": {1: "n"}, **{h: {1: "n"} for h in L.HEADS}}
-    torch.onnx.export(stack, (mel, *states), path, input_names=in_names, output_names=out_names,
-                      dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
-                      training=torch.onnx.TrainingMode.EVAL)
+    with warnings.catch_warnings():
+        # tracing the LSTMs warns about batch sizes and shape checks; the graph is batch 1 with h/c inputs
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", message=".*batch_size other than 1.*")
+        torch.onnx.export(stack, (mel, *states), path, input_names=in_names, output_names=out_names,
+                          dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
+                          training=torch.onnx.TrainingMode.EVAL)
     stack.eval()
     model = onnx.load(path)
     del model.metadata_props[:]

@@ -211,7 +211,7 @@ def build_one(job: Job) -> dict:
     from .render.augment import augment
     from .violinist import PERFORMERS, perform
 
-    row = {"file": None, "piece": job.piece.key, "ref": job.ref, "split": job.split, "take": job.take,
+    row: dict = {"file": None, "piece": job.piece.key, "ref": job.ref, "split": job.split, "take": job.take,
            "performer": job.performer, "sound": job.sound, "source": job.piece.source}
     try:
         with warnings.catch_warnings(record=True) as caught:

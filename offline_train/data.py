@@ -150,7 +150,7 @@ def corrupt_onehot(labels: np.ndarray, rng: np.random.Generator, *, p_segment: f
                 b = min(W, a + int(rng.integers(4, 40)))
                 lab[i, a:b, h] = rng.integers(0, L.N_CLASSES[head])
             flips = rng.random(W) < p_frame
-            lab[i, flips, h] = rng.integers(0, L.N_CLASSES[head], flips.sum())
+            lab[i, flips, h] = rng.integers(0, L.N_CLASSES[head], int(np.count_nonzero(flips)))
     oh = L.to_onehot(lab.reshape(-1, 4)).reshape(n, W, L.ONEHOT_DIM)
     conf = 1.0 - smooth * rng.random((n, W, 1)).astype(np.float32)
     out = np.empty_like(oh)

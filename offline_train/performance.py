@@ -127,12 +127,13 @@ def interpret(piece: Piece, seed: int = 0, cfg: Interpretation = DEFAULT) -> Per
         end = max(end, start + 0.03)
         for k in group:
             n = notes[k]
+            assert n.string is not None and n.position is not None and n.finger is not None  # complete()
             dur = end - start
             vibrato = dur >= cfg.vibrato_min_s and n.finger != L.OPEN and not n.pizz and n.harmonic != 1
             played.append(
                 PlayedNote(
-                    pitch=n.pitch, start=start, end=end, string=int(n.string), position=int(n.position),
-                    finger=int(n.finger), bow=None if n.pizz else n.bow, velocity=float(vel[k]),
+                    pitch=n.pitch, start=start, end=end, string=n.string, position=n.position,
+                    finger=n.finger, bow=None if n.pizz else n.bow, velocity=float(vel[k]),
                     new_stroke=new_stroke, pizz=n.pizz, harmonic=n.harmonic, chord=int(chord[k]),
                     vibrato_rate=float(vib_rate + rng.normal(0, 0.25)) if vibrato else 0.0,
                     vibrato_depth=float(rng.uniform(*cfg.vibrato_depth_st)) if vibrato else 0.0,
@@ -171,6 +172,6 @@ def frame_labels(perf: Performance, n_frames: int, fps: int, cfg: Interpretation
             end = later[0]
         t0 = int(np.searchsorted(times, n.start, side="left"))
         t1 = int(np.searchsorted(times, end, side="left"))
-        bow = L.NONE["bow"] if n.pizz else n.bow
+        bow = L.NONE["bow"] if n.pizz or n.bow is None else n.bow
         out[t0:t1] = (bow, n.string, n.finger, n.position)
     return out

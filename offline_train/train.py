@@ -80,7 +80,7 @@ def build_model(stage: str, cfg: NetConfig, stats: Stats, device, kind: str = ST
 def bf_loss(logits: dict[str, torch.Tensor], lab: torch.Tensor, k: int) -> torch.Tensor:
     """Cross-entropy summed over heads; with look-ahead k the output at t answers for t - k."""
     W = lab.shape[1] - k
-    loss = 0.0
+    loss = torch.zeros((), device=lab.device)
     for h, head in enumerate(L.HEADS):
         lg = logits[head][:, k:]  # (B, W, C)
         target = lab[:, :W, h].reshape(-1).long()
@@ -182,9 +182,12 @@ def plot_curves(rows: list[dict], path: Path) -> None:
             ax.plot([r["step"] for r in va], [float(r["val_loss"]) for r in va], "o-", label="validation")
         ax.set_title(title)
         ax.set_xlabel("step")
-        ax.set_yscale("log")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if tr or va:
+            ax.set_yscale("log")
+            ax.legend()
+        else:
+            ax.text(0.5, 0.5, "not trained in this run", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
