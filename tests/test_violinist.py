@@ -421,6 +421,19 @@ def test_nothing_passes_through_the_violin(motions):
         assert neck.max() < 0.002 and body.max() < 0.008, name
 
 
+def test_bow_and_bow_hand_keep_off_the_head(motions):
+    for name, m in motions.items():
+        H = PERFORMERS[name].height_m
+        J = m.joints.astype(float)
+        head, top = J[:, S.INDEX["head"]], J[:, S.INDEX["head_top"]]
+        skull = head + 0.45 * (top - head) + np.array([0.0, 0.02 * H, 0.0])  # middle of the skull
+        hand = np.linalg.norm(J[:, 12:36] - skull[:, None], axis=-1).min(axis=1)
+        assert hand.min() > 0.15, name
+        a, b = m.bow[:, 0].astype(float), m.bow[:, 1].astype(float)
+        u = np.clip(K.dot(skull - a, b - a) / K.dot(b - a, b - a), 0.0, 1.0)
+        assert np.linalg.norm(a + u[:, None] * (b - a) - skull, axis=-1).min() > 0.11, name
+
+
 def test_violin_rests_on_the_collarbone(motions):
     """Between jaw and shoulder: the back of the violin lies over the inner half of the left collarbone,
     at most a shoulder rest's height above it."""
