@@ -150,7 +150,8 @@ def string_angle(sigma: np.ndarray | float) -> np.ndarray:
     return (1.5 - np.asarray(sigma, dtype=np.float64)) * BOW_PLANE_STEP_RAD
 
 
-def string_local(sigma: np.ndarray, x: np.ndarray, lift: np.ndarray | float = 0.0) -> np.ndarray:
+def string_local(sigma: np.ndarray | float, x: np.ndarray | float, lift: np.ndarray | float = 0.0
+                 ) -> np.ndarray:
     """Point on string level σ at x m from the nut, ``lift`` m off the string along its outward normal.
 
     sigma, x, lift broadcast to shape S → local (l, s, h) coordinates (S, 3) m.

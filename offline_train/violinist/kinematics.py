@@ -40,7 +40,7 @@ def apply(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...j->...i", R, v)
 
 
-def _rot(angle: np.ndarray, i: int, j: int) -> np.ndarray:
+def _rot(angle: np.ndarray | float, i: int, j: int) -> np.ndarray:
     a = np.asarray(angle, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
     R = np.zeros(a.shape + (3, 3))

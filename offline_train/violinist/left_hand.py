@@ -180,22 +180,22 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
         if idx.size > 1:  # a double stop with one finger on two strings: one press across both
             same = np.concatenate([[False], np.abs(s0[1:] - s0[:-1]) < 1e-6])
             keep = ~same
-            for j in np.flatnonzero(same):
-                k = j - 1
+            for q in np.flatnonzero(same):
+                k = q - 1
                 while same[k]:
                     k -= 1
-                sg[k] = 0.5 * (sg[k] + sg[j])
+                sg[k] = 0.5 * (sg[k] + sg[q])
             s0, e0, sg, ns = s0[keep], np.maximum.reduceat(e0, np.flatnonzero(keep)), sg[keep], ns[keep]
         keys, vals, durs = [], [], []
         lk, lv, ld = [], [], []
-        prev_end, prev_start = -np.inf, -np.inf
+        f_end, f_start = -np.inf, -np.inf
         for j in range(s0.size):
-            gap = s0[j] - prev_end
+            gap = s0[j] - f_end
             moved = j > 0 and (abs(sg[j] - sg[j - 1]) > 1e-6 or abs(ns[j] - ns[j - 1]) > 1e-6)
             if j == 0 or gap >= FINGER_HOLD_GAP_S:
                 if j > 0:  # release the previous press
                     tl = min(FINGER_LIFT_S, 0.5 * gap)
-                    keys.append(prev_end + tl)
+                    keys.append(f_end + tl)
                     vals.append(0.0)
                     durs.append(tl)
                 td = min(FINGER_DROP_S, 0.5 * gap) if j else FINGER_DROP_S
@@ -204,20 +204,20 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
                 durs.append(td)
                 mv = min(SHIFT_MAX_S, max(gap - 0.5 * td, SHIFT_FLOOR_S)) if j else SHIFT_FLOOR_S
             else:
-                room = max(gap, SHIFT_SHARE * (s0[j] - prev_start))
+                room = max(gap, SHIFT_SHARE * (s0[j] - f_start))
                 if abs(sg[j] - sg[j - 1]) > 0.5:  # hop to another string: a quick lift and drop
                     th = max(min(FINGER_DROP_S, 0.5 * room), SHIFT_FLOOR_S / 2)
                     keys += [s0[j] - th, s0[j]]
                     vals += [FINGER_HOP_DEPTH, 1.0]
                     durs += [th, th]
-                mv = float(_shift_durations(np.array([s0[j]]), np.array([prev_end]), np.array([prev_start]),
+                mv = float(_shift_durations(np.array([s0[j]]), np.array([f_end]), np.array([f_start]),
                                             np.array([ns[j] - ns[j - 1]]), st.shift_time)[0])
             if j == 0 or moved:
                 lk.append(s0[j])
                 lv.append((ns[j], sg[j]))
                 ld.append(mv)
-            prev_end, prev_start = e0[j], s0[j]
-        keys.append(prev_end + FINGER_LIFT_S)
+            f_end, f_start = e0[j], s0[j]
+        keys.append(f_end + FINGER_LIFT_S)
         vals.append(0.0)
         durs.append(FINGER_LIFT_S)
         order = np.argsort(np.array(keys), kind="stable")

@@ -31,7 +31,8 @@ def min_jerk(u: np.ndarray) -> np.ndarray:
 
 
 def keyframes(
-    t: np.ndarray, key_times: np.ndarray, values: np.ndarray, durations: np.ndarray, initial: np.ndarray
+    t: np.ndarray, key_times: np.ndarray, values: np.ndarray, durations: np.ndarray,
+    initial: np.ndarray | float,
 ) -> np.ndarray:
     """A piecewise-constant signal with smooth transitions, evaluated at times ``t``.
 
