@@ -3,10 +3,12 @@
 :class:`StreamingStack` runs the causal bowing/fingering network and the
 motion network over ``n ≥ 1`` new frames, with every piece of context as an
 explicit state: the last ``k - 1`` input frames of each causal time
-convolution, each LSTM's ``h`` and ``c``, and (with look-ahead) the delay
-line that holds the motion network's mel input back by ``lookahead`` frames.
-Zeros are the initial states. Normalisation (per-bin mel mean/std) is inside
-the graph: the engine feeds raw log-mel from :mod:`models.features`.
+convolution and each LSTM's ``h`` and ``c``. Zeros are the initial states.
+With look-ahead k, the bowing/fingering network answers for frame ``t - k``
+at step ``t`` and the motion network reads those posteriors beside the
+newest mel frame, so the joints of a step describe frame ``t - k`` too.
+Normalisation (per-bin mel mean/std) is inside the graph: the engine feeds
+raw log-mel from :mod:`models.features`.
 
 Contract of the exported file: input ``mel`` float32 [1, n, 128] and
 ``in_state_*``; outputs ``bow``, ``string``, ``finger``, ``position``
@@ -64,8 +66,6 @@ class StreamingStack(nn.Module):
             lstm = self.motion.lstms[name]
             specs += [(f"motion_{name}_h", (lstm.num_layers, 1, lstm.hidden_size)),
                       (f"motion_{name}_c", (lstm.num_layers, 1, lstm.hidden_size))]
-        if self.cfg.lookahead:
-            specs.append(("mel_delay", (1, self.cfg.lookahead, self.cfg.n_mels)))
         return specs
 
     def initial_states(self) -> list[torch.Tensor]:
@@ -97,13 +97,8 @@ class StreamingStack(nn.Module):
             logits = {h: self.bf.heads[h](self._trunk_step(self.bf.trunks[i], x, st, i, new))
                       for i, h in enumerate(L.HEADS)}
         post = {h: torch.softmax(logits[h], dim=-1) for h in L.HEADS}  # (1, n, C) each
-        mx = x
-        if self.cfg.lookahead:
-            line = torch.cat([st["mel_delay"], x], dim=1)  # (1, k + n, M)
-            mx = line[:, : x.shape[1]]
-            new["mel_delay"] = line[:, x.shape[1] :]
         m = self.motion
-        emb = torch.cat([m.emb_onehot(torch.cat([post[h] for h in L.HEADS], -1)), m.emb_mel(mx)], -1)
+        emb = torch.cat([m.emb_onehot(torch.cat([post[h] for h in L.HEADS], -1)), m.emb_mel(x)], -1)
         parts = {}
         for name in m.branch_names:
             y, (hh, cc) = m.lstms[name](emb, (st[f"motion_{name}_h"], st[f"motion_{name}_c"]))
@@ -114,14 +109,15 @@ class StreamingStack(nn.Module):
 
     @torch.no_grad()
     def offline(self, mel: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """The whole-sequence causal model on raw log-mel (1, T, M): what streaming must reproduce."""
+        """The whole-sequence causal model on raw log-mel (1, T, M): what streaming must reproduce.
+
+        Row t of every output describes frame ``t - lookahead``, as in streaming.
+        """
         self.eval()
         x = (mel - self.mel_mean) / self.mel_std
         logits = self.bf(x)
         post = {h: torch.softmax(logits[h], -1) for h in L.HEADS}
-        k = self.cfg.lookahead
-        mx = torch.cat([torch.zeros_like(x[:, :k]), x[:, : x.shape[1] - k]], 1) if k else x
-        joints = self.motion(torch.cat([post[h] for h in L.HEADS], -1), mx)
+        joints = self.motion(torch.cat([post[h] for h in L.HEADS], -1), x)
         return post, joints
 
 

@@ -12,9 +12,10 @@ at once â€” for a causal run that is what streaming computes, frame for frame â€
 and its bowing/fingering comes from its own bf network, the motion network
 being fed those posteriors as deployed (a single-branch baseline without a
 ``bf.pt`` of its own takes the posteriors of the stack of its form, or of the
-causal stack when no bidirectional one is given). The
-look-ahead k of a causal run is undone (:func:`offline_train.train.posteriors`)
-so every output is aligned with the frame it describes.
+causal stack when no bidirectional one is given). A causal run with look-ahead
+k answers for frame t - k at step t (bowing/fingering and joints alike); that
+is undone (:func:`offline_train.train.align_lookahead`) so every output is
+aligned with the frame it describes.
 
 Baselines that need no training: ``mean_pose`` (the training split's mean
 pose on every frame) and ``pitch_lowest_position`` (bowing/fingering from a
@@ -210,8 +211,9 @@ def check_run(run: Run, takes: list[EvalTake], what: str) -> None:
 def predict(run: Run, take: Take, device, bf_run: Run | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Whole-take output of a run: joints (T, 75, 3) float64 m and, when it reads labels, codes (T, 4).
 
-    The bowing/fingering posteriors come from ``run.bf`` or else ``bf_run.bf``,
-    aligned to the frames (look-ahead undone); the motion model is fed them.
+    The bowing/fingering posteriors come from ``run.bf`` or else ``bf_run.bf``;
+    the motion model is fed them as the stack runs (k frames late beside the
+    newest mel), and both outputs are then aligned to the frames.
     """
     T = len(take)
     if uses_labels(run.kind):
@@ -219,15 +221,18 @@ def predict(run: Run, take: Take, device, bf_run: Run | None = None) -> tuple[np
         if src is None or src.bf is None:
             raise EvalError(f"{run.path}: a {run.kind} model needs bowing/fingering posteriors and no bf "
                             "network is available (give --causal/--bidirectional stacks)")
-        post = TR.posteriors(src.bf, take.mel, src.stats, device, src.cfg.lookahead)  # (T, 27)
-        labels: np.ndarray | None = L.from_onehot(post)
+        if src.cfg.lookahead != run.cfg.lookahead:
+            raise EvalError(f"{run.path}: look-ahead {run.cfg.lookahead} cannot read the posteriors of "
+                            f"{src.path} (look-ahead {src.cfg.lookahead})")
+        post = TR.posteriors(src.bf, take.mel, src.stats, device, src.cfg.lookahead, aligned=False)
+        labels: np.ndarray | None = L.from_onehot(TR.align_lookahead(post, src.cfg.lookahead))
     else:
         post = np.zeros((T, L.ONEHOT_DIM), np.float32)  # read by no layer of an audio-only model
         labels = None
     mel = torch.as_tensor(run.stats.norm_mel(take.mel))[None].to(device)
     run.motion.eval()
     joints = run.motion(torch.as_tensor(post, dtype=torch.float32)[None].to(device), mel)[0]
-    return joints.double().cpu().numpy(), labels
+    return TR.align_lookahead(joints.double().cpu().numpy(), run.cfg.lookahead), labels
 
 
 # ---------------------------------------------------------------- pitch + lowest-position baseline

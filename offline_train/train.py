@@ -95,16 +95,41 @@ def motion_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return l1 + DISPLACEMENT_WEIGHT * disp
 
 
+def align_lookahead(x: np.ndarray, k: int) -> np.ndarray:
+    """Outputs whose row t describes frame t - k (a look-ahead-k model) → row t describes frame t.
+
+    The last k frames have no answer yet; they repeat the last one.
+    """
+    if not k:
+        return x
+    return np.concatenate([x[k:], np.repeat(x[-1:], k, 0)])
+
+
 @torch.no_grad()
-def posteriors(bf: nn.Module, mel: np.ndarray, stats: Stats, device, k: int = 0) -> np.ndarray:
-    """Whole-take bowing/fingering posteriors (T, 27), aligned to the frames (look-ahead undone)."""
+def posteriors(bf: nn.Module, mel: np.ndarray, stats: Stats, device, k: int = 0,
+               aligned: bool = True) -> np.ndarray:
+    """Whole-take bowing/fingering posteriors (T, 27).
+
+    ``aligned``: look-ahead undone (row t = frame t); otherwise as the stack
+    runs them (row t = frame t - k, what the motion network of a look-ahead-k
+    stack consumes next to the current mel frame).
+    """
     bf.eval()
     x = torch.as_tensor(stats.norm_mel(mel))[None].to(device)
     out = bf(x)
     probs = torch.cat([torch.softmax(out[h][0], -1) for h in L.HEADS], -1).cpu().numpy()
-    if k:
-        probs = np.concatenate([probs[k:], np.repeat(probs[-1:], k, 0)])
-    return probs
+    return align_lookahead(probs, k) if aligned else probs
+
+
+def motion_inputs(mel: np.ndarray, lab: np.ndarray, jts: np.ndarray, k: int):
+    """Windows of W + k frames → what a look-ahead-k motion network sees and answers, W frames each.
+
+    At step i the network reads the mel of frame s + i + k (the newest audio)
+    and the bowing/fingering of frame s + i (which the bowing/fingering network
+    gives k frames late), and answers the joints of frame s + i.
+    """
+    W = mel.shape[1] - k
+    return mel[:, k:], lab[:, :W], jts[:, :W]
 
 
 @torch.no_grad()
@@ -127,12 +152,16 @@ def validate(stage: str, model: nn.Module, takes: list[Take], stats: Stats, cfg:
     errs_gt, errs_est, n = 0.0, 0.0, 0
     for t in takes:
         mel = torch.as_tensor(stats.norm_mel(t.mel))[None].to(device)
-        target = torch.as_tensor(t.joints)[None].to(device)
-        gt = torch.as_tensor(L.to_onehot(t.labels))[None].to(device)
-        errs_gt += float((model(gt, mel) - target).abs().mean()) * len(t)
+        k = cfg.lookahead
+        gt = L.to_onehot(t.labels)
+        if k:  # the ground truth as the stack would deliver it: k frames late
+            gt = np.concatenate([np.repeat(gt[:1], k, 0), gt[:-k]])
+        pred = model(torch.as_tensor(gt)[None].to(device), mel)[0].cpu().numpy()
+        errs_gt += float(np.abs(align_lookahead(pred, k) - t.joints).mean()) * len(t)
         if bf is not None:
-            est = torch.as_tensor(posteriors(bf, t.mel, stats, device, cfg.lookahead))[None].to(device)
-            errs_est += float((model(est, mel) - target).abs().mean()) * len(t)
+            est = torch.as_tensor(posteriors(bf, t.mel, stats, device, k, aligned=False))[None].to(device)
+            pred = model(est, mel)[0].cpu().numpy()
+            errs_est += float(np.abs(align_lookahead(pred, k) - t.joints).mean()) * len(t)
         n += len(t)
     out = {"val_l1_mm_gt_onehot": 1000 * errs_gt / n}
     if bf is not None:
@@ -221,19 +250,21 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         bf = BowingFingeringNet(cfg).to(device)
         bf.load_state_dict(ckb["model"])
     batch = a.batch_bf if stage == "bf" else a.batch_motion
-    k = cfg.lookahead if stage == "bf" else 0
+    k = cfg.lookahead
     bar = tqdm(total=a.steps, initial=step, desc=f"{stage} ({cfg.form})", disable=rank != 0, file=sys.stderr,
                dynamic_ncols=True)
     t0 = time.perf_counter()
     while step < a.steps:
         ddp.train()
         mel, lab, jts = sample_windows(train, batch, a.window + k, rng)
-        x = torch.as_tensor(stats.norm_mel(mel)).to(device)
         if stage == "bf":
+            x = torch.as_tensor(stats.norm_mel(mel)).to(device)
             loss = bf_loss(ddp(x), torch.as_tensor(lab.astype(np.int64)).to(device), k)
         else:
-            oh = torch.as_tensor(corrupt_onehot(lab, rng)).to(device)
-            loss = motion_loss(ddp(oh, x), torch.as_tensor(jts).to(device))
+            mel_in, lab_in, jts_out = motion_inputs(mel, lab, jts, k)
+            x = torch.as_tensor(stats.norm_mel(mel_in)).to(device)
+            oh = torch.as_tensor(corrupt_onehot(lab_in, rng)).to(device)
+            loss = motion_loss(ddp(oh, x), torch.as_tensor(jts_out).to(device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(ddp.parameters(), GRAD_CLIP)

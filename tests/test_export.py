@@ -76,7 +76,7 @@ def test_contract_names_and_metadata(tmp_path):
     assert ins["mel"].shape[0] == 1 and ins["mel"].shape[2] == 128 and isinstance(ins["mel"].shape[1], str)
     states_in = sorted(n[len("in_state_"):] for n in ins if n.startswith("in_state_"))
     states_out = sorted(n[len("out_state_"):] for n in outs if n.startswith("out_state_"))
-    assert states_in == states_out and "mel_delay" in states_in
+    assert states_in == states_out and {"bf0_h", "bf0_c", "motion_left_hand_h"} <= set(states_in)
     assert outs[:5] == ["bow", "string", "finger", "position", "joints"]
     props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     for key in ("format_version", "sample_rate", "fps", "n_fft", "lookahead_frames", "normalisation",

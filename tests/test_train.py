@@ -121,3 +121,20 @@ def test_export_cli_writes_a_checked_model_file(tiny, tmp_path):
                     "--window", "32", "--batch-motion", "4", "--form", "bidirectional"]) == 0
     assert EX.main([str(bi), "--out", str(tmp_path / "x.onnx")]) == 2
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_lookahead_alignment_of_the_motion_stage():
+    T, k = 10, 3
+    frames = np.arange(T)
+    mel = np.broadcast_to(frames[None, :, None], (1, T, 128)).astype(np.float32)
+    lab = np.broadcast_to(frames[None, :, None], (1, T, 4)).astype(np.int8)
+    jts = np.broadcast_to(frames[None, :, None, None], (1, T, 75, 3)).astype(np.float32)
+    m, la, j = TR.motion_inputs(mel, lab, jts, k)
+    assert m.shape[1] == la.shape[1] == j.shape[1] == T - k
+    # step i: mel of frame i + k, labels and joints of frame i
+    np.testing.assert_array_equal(m[0, :, 0], frames[k:])
+    np.testing.assert_array_equal(la[0, :, 0], frames[: T - k])
+    np.testing.assert_array_equal(j[0, :, 0, 0], frames[: T - k])
+    # outputs of a look-ahead-k model (row t = frame t - k) re-aligned to the frames
+    out = np.r_[np.zeros(k), frames[: T - k]]
+    np.testing.assert_array_equal(TR.align_lookahead(out, k)[: T - k], frames[: T - k])
