@@ -24,7 +24,7 @@ class DataError(ValueError):
 @dataclass
 class Take:
     name: str
-    mel: np.ndarray  # (T, 128) float32, raw log-mel
+    mel: np.ndarray  # (T, 128) float16 in memory (log-mel needs no more; halves a split's footprint)
     labels: np.ndarray  # (T, 4) int8
     joints: np.ndarray  # (T, 75, 3) float32 m
     fps: int
@@ -53,7 +53,7 @@ def load_take(path: Path) -> Take:
         if mel.ndim != 2 or lab.shape != (len(mel), 4) or j.shape != (len(mel), S.N_JOINTS, 3):
             raise DataError(f"{path}: shapes mel {mel.shape}, labels {lab.shape}, joints {j.shape} disagree")
         get = lambda k: str(z[k]) if k in z.files else ""  # noqa: E731
-        return Take(path.stem, mel.astype(np.float32), L.check_labels(lab), j.astype(np.float32),
+        return Take(path.stem, mel.astype(np.float16), L.check_labels(lab), j.astype(np.float32),
                     int(z["fps"]), get("performer"), get("sound"), get("source"),
                     z["notes"] if "notes" in z.files else None)
 
@@ -90,7 +90,7 @@ class Stats:
 
     @classmethod
     def from_takes(cls, takes: list[Take]) -> Stats:
-        mel = np.concatenate([t.mel for t in takes])
+        mel = np.concatenate([t.mel for t in takes]).astype(np.float32)
         joints = np.concatenate([t.joints for t in takes])
         mean_pose = joints.mean(0)
         return cls(mel.mean(0).astype(np.float32), (mel.std(0) + 1e-3).astype(np.float32),
