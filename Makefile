@@ -10,7 +10,7 @@ OUT ?= out
 APT_PACKAGES := fluidsynth libfluidsynth3 fluid-soundfont-gm timgm6mb-soundfont \
 	musescore-general-soundfont-small libsndfile1 ffmpeg libportaudio2 jackd2 liblo-tools puredata-core
 
-.PHONY: setup system-deps demo test lint clean
+.PHONY: setup system-deps demo test lint clean data
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ demo: setup
 	$(PY) -m offline_train.preview "$$(ls $(OUT)/demo-data/train/*.npz | head -n 1)" --out $(OUT)/demo-preview.png
 	$(PY) -m offline_train.preview "$$(ls $(OUT)/demo-data/train/*.npz | head -n 1)" --out $(OUT)/demo-preview.gif
 	@echo "demo: dataset in $(OUT)/demo-data/, preview in $(OUT)/demo-preview.png and $(OUT)/demo-preview.gif"
+
+# The full training set: every YTVF and TNUA piece and 200 music21 tunes, FluidSynth and built-in sounds.
+data: system-deps setup
+	$(PY) -m offline_train.build_dataset --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
+		--out data/full --renderer mixed --seed 0
 
 test: system-deps setup
 	$(PY) -m pytest -q

@@ -411,7 +411,7 @@ def add_take_metrics(name: str, runs_out: dict, et: EvalTake, joints: np.ndarray
 def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None = None,
              baselines: dict[str, Path] | None = None, sweep: dict[int, Path] | None = None,
              split: str = "test", dtw_stride: int = 1, pitch_baseline: bool = True,
-             device: str | None = None, log=print) -> dict:
+             device: str | None = None, sources: tuple[str, ...] | None = None, log=print) -> dict:
     """Run the whole evaluation and write OUT (see the module docstring); returns the eval.json object."""
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     try:
@@ -419,6 +419,10 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
         takes = load_eval_takes(data, split, train)
     except DataError as e:
         raise EvalError(str(e)) from e
+    if sources:
+        takes = [t for t in takes if t.take.source in sources]
+        if not takes:
+            raise EvalError(f"no {split} takes from source(s) {', '.join(sources)} in {data}")
     norm = M.PoseNorm.from_joints([t.joints for t in train])
     mean_pose = mean_pose_of(train)
     fps = takes[0].take.fps
@@ -463,7 +467,8 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
     result["baselines"] = {name: rep.summary() for name, rep in base_reports.items()}
     if sweep_runs:
         result["latency_sweep"] = latency_sweep(sweep_runs, takes, dev, log)
-    result["meta"] = {"data": str(data), "split": split, "fps": fps, "n_takes": len(takes),
+    result["meta"] = {"data": str(data), "split": split, "sources": list(sources or []),
+                      "fps": fps, "n_takes": len(takes),
                       "dtw_stride": dtw_stride, "conditions": sorted({et.condition for et in takes}),
                       "pose_norm": {"mean_m": norm.mean, "std_m": norm.std},
                       "units": {"L1": "mm", "DTW": "m^2 (accumulated)", "jerk": "m/s^3",
@@ -705,6 +710,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--latency-sweep", nargs="+", default=[], metavar="K=RUN",
                     help="causal stack runs trained with look-ahead K frames")
     ap.add_argument("--split", default="test")
+    ap.add_argument("--source", action="append", default=[], metavar="NAME",
+                    help="only takes of this source (ytvf, tnua, music21); repeatable")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--dtw-stride", type=int, default=1,
                     help="DTW on every N-th frame (1: exact on all frames; O(T²) time)")
@@ -733,6 +740,7 @@ def main(argv=None) -> int:
         result = evaluate(a.data, a.causal, a.out, bidirectional=a.bidirectional, baselines=baselines,
                           sweep=sweep, split=a.split, dtw_stride=a.dtw_stride,
                           pitch_baseline=not a.no_pitch_baseline, device=a.device,
+                          sources=tuple(a.source) or None,
                           log=lambda s: print(s, file=sys.stderr))
     except (EvalError, M.MetricError) as e:
         print(f"evaluate: error: {e}", file=sys.stderr)

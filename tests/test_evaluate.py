@@ -231,3 +231,6 @@ def test_errors_name_the_problem(tiny, runs, tmp_path, capsys):
     assert "NAME=RUN" in capsys.readouterr().err
     assert EV.main(["--data", str(tiny), "--causal", str(tmp_path), "--out", out]) == 2
     assert "no motion.pt" in capsys.readouterr().err
+    assert EV.main(["--data", str(tiny), "--causal", str(runs / "causal"), "--out", out,
+                    "--source", "ytvf", "--no-pitch-baseline"]) == 2
+    assert "no test takes from source(s) ytvf" in capsys.readouterr().err
