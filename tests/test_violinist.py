@@ -706,3 +706,24 @@ def test_sketch_writes_a_png(tmp_path, motions):
     out = draw(m.joints, m.violin, m.bow, [10, 200], tmp_path / "poses.png", views=("front", "bow_side"))
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_quick_changes_between_arco_and_pizzicato_stay_humanly_fast():
+    """Bowed notes right before and after pizzicato (as in the Polonaise): the hand still has to travel."""
+    w = Writer(np.random.default_rng(3))
+    for gap_before, gap_after in ((0.14, 0.0), (0.05, 0.1), (0.3, 0.02)):
+        for f in (1, 2, 3):
+            w.note(1, 0, f, 0.15, gap=0.01)
+        w.rest(gap_before)
+        w.note(2, 0, 2, 0.28, pizz=True)
+        w.note(1, 0, 0, 0.28, pizz=True)
+        w.rest(gap_after)
+        for f in (3, 2, 1):
+            w.note(0, 0, f, 0.15, gap=0.01)
+        w.rest(0.5)
+    perf = Performance("arco-pizz", "test", w.notes, duration=w.t + 0.5, tempo_bpm=120.0)
+    perf.check()
+    n = int(perf.duration * FPS)
+    for name in sorted(PERFORMERS):
+        m = perform(perf, PERFORMERS[name], n_frames=n, fps=FPS)
+        assert max_speed(m) <= 8.0, f"{name}: {max_speed(m):.2f} m/s"
