@@ -714,6 +714,7 @@ def test_quick_changes_between_arco_and_pizzicato_stay_humanly_fast():
     for gap_before, gap_after in ((0.14, 0.0), (0.05, 0.1), (0.3, 0.02)):
         for f in (1, 2, 3):
             w.note(1, 0, f, 0.15, gap=0.01)
+        w.note(1, 0, 3, 0.14, chord_with=(2, 0, 2))  # a bowed double stop, then straight to pizzicato
         w.rest(gap_before)
         w.note(2, 0, 2, 0.28, pizz=True)
         w.note(1, 0, 0, 0.28, pizz=True)

@@ -86,7 +86,7 @@ BRIDGE_MIN_M, BRIDGE_MAX_M = 0.01, 0.05
 # ------------------------------------------------------------- pizzicato ---
 PIZZ_X_M = V.FINGERBOARD_LENGTH - 0.012  # pluck point from the nut, near the end of the fingerboard
 PLUCK_LEAD_S = 0.04  # the finger is on the string this long before the onset
-PIZZ_PREP_S, PIZZ_MIN_PREP_S, PIZZ_RETURN_S = 0.30, 0.24, 0.30  # s; the minimum keeps the hand under ~4 m/s
+PIZZ_PREP_S, PIZZ_MIN_PREP_S, PIZZ_RETURN_S = 0.40, 0.30, 0.40  # s; the minimum keeps the hand humanly fast
 PIZZ_MERGE_S = 0.8  # pizzicato notes closer than this keep the hand in pizzicato pose
 PLUCK_S = 0.05  # the pluck itself
 PLUCK_SIDE_M, PLUCK_UP_M = 0.012, 0.010  # finger travel of a pluck, across and off the string
