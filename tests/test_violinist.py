@@ -728,3 +728,22 @@ def test_quick_changes_between_arco_and_pizzicato_stay_humanly_fast():
     for name in sorted(PERFORMERS):
         m = perform(perf, PERFORMERS[name], n_frames=n, fps=FPS)
         assert max_speed(m) <= 8.0, f"{name}: {max_speed(m):.2f} m/s"
+
+
+def test_slerp_frames_is_exact_at_the_ends_and_continuous_through_a_half_turn():
+    from scipy.spatial.transform import Rotation
+
+    from offline_train.violinist import kinematics as KK
+
+    T = 200
+    ang = np.deg2rad(np.linspace(170.0, 190.0, T))  # the target frame turns through a half turn
+    R1 = Rotation.from_rotvec(ang[:, None] * np.array([0.0, 0.0, 1.0])).as_matrix()
+    R0 = np.broadcast_to(np.eye(3), (T, 3, 3))
+    np.testing.assert_allclose(KK.slerp_frames(R0, R1, np.zeros(T)), R0, atol=1e-12)
+    np.testing.assert_allclose(KK.slerp_frames(R0, R1, np.ones(T)), R1, atol=1e-9)
+    mid = KK.slerp_frames(R0, R1, np.full(T, 0.5))
+    steps = Rotation.from_matrix(np.swapaxes(mid[:-1], -1, -2) @ mid[1:]).magnitude()
+    assert np.max(steps) < np.deg2rad(1.0)  # no flip from one side to the other
+    lin = KK.blend_frames(R0, R1, np.full(T, 0.5))
+    lin_steps = Rotation.from_matrix(np.swapaxes(lin[:-1], -1, -2) @ lin[1:]).magnitude()
+    assert np.max(lin_steps) > np.deg2rad(30.0)  # what the linear blend does there

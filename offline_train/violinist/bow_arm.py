@@ -558,7 +558,7 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
         d_p = K.apply(body.chest_R, K.normalize(PIZZ_BOW_DIR))
         ww = w[:, None]
         wrist = (1.0 - ww) * wrist + ww * wrist_p
-        Rh = K.blend_frames(Rh, Rp, w)
+        Rh = K.slerp_frames(Rh, Rp, w)  # bow grip → pizzicato hand: a large turn
         frog = (1.0 - ww) * frog + ww * frog_p
         d_bow = K.normalize((1.0 - ww) * d_bow + ww * d_p)
         pizz_local = {"index": K.to_local(wrist, Rh, pluck_pt)}

@@ -117,10 +117,38 @@ def blend_frames(R0: np.ndarray, R1: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Rotation between R0 (w = 0) and R1 (w = 1), (..., 3, 3); w (...,) in [0, 1].
 
     Linear blend of the matrices re-orthonormalised: exact at the ends, smooth in
-    ``w``, and close to a slerp for the < 90° differences it is used for.
+    ``w``, and close to a slerp for the < 90° differences it is used for (larger
+    ones: :func:`slerp_frames`).
     """
     ww = np.asarray(w, dtype=np.float64)[..., None, None]
     return orthonormalize((1.0 - ww) * R0 + ww * R1)
+
+
+def slerp_frames(R0: np.ndarray, R1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Rotation between R0 (w = 0) and R1 (w = 1) over time, (T, 3, 3); w (T,) in [0, 1].
+
+    Spherical: R0 · exp(w · log(R0ᵀ R1)), constant angular speed in ``w``. Near a
+    half-turn difference the short way round is ambiguous and may switch sides from
+    one frame to the next; the way is chosen continuous in time instead (a linear
+    blend of the matrices degenerates there and flips the frame within one step).
+    """
+    from scipy.spatial.transform import Rotation
+
+    R0 = np.asarray(R0, dtype=np.float64)
+    R1 = np.asarray(R1, dtype=np.float64)
+    shape = np.broadcast_shapes(R0.shape, R1.shape)
+    ww = np.broadcast_to(np.asarray(w, dtype=np.float64), shape[:-2]).reshape(-1)
+    a = np.broadcast_to(R0, shape).reshape(-1, 3, 3)
+    b = np.broadcast_to(R1, shape).reshape(-1, 3, 3)
+    rel = Rotation.from_matrix(np.swapaxes(a, -1, -2) @ b).as_rotvec()  # (N, 3), angle ≤ π
+    active = np.flatnonzero((ww > 0) & (ww < 1))
+    for i, j in zip(active[:-1], active[1:], strict=True):  # same rotation, the other way round
+        if j == i + 1 and rel[j] @ rel[i] < 0:
+            ang = np.linalg.norm(rel[j])
+            if ang > 1e-9:
+                rel[j] = -rel[j] / ang * (2.0 * np.pi - ang)
+    step = Rotation.from_rotvec(rel * ww[:, None]).as_matrix()
+    return (a @ step).reshape(shape)
 
 
 def soft_reach(dist: np.ndarray, reach: float, soft_from: float) -> np.ndarray:
