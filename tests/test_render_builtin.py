@@ -7,6 +7,7 @@ import time
 import librosa
 import numpy as np
 import pytest
+from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 
 from models import labels as L
 from offline_train.render import (
@@ -21,36 +22,7 @@ from offline_train.render import (
     vibrato_track,
 )
 from offline_train.render.builtin import BUILTIN_SOUNDS, render_builtin
-from offline_train.score import Performance, PieceError, PlayedNote
-
-SR = 24_000
-STRING_OF = {55: L.G, 62: L.D, 67: L.G, 69: L.A, 71: L.A, 74: L.A, 76: L.E, 81: L.E}
-
-
-def note(pitch: int, start: float, end: float, **kw) -> PlayedNote:
-    kw.setdefault("string", STRING_OF.get(pitch, L.A))
-    kw.setdefault("position", 0)
-    kw.setdefault("finger", 1)
-    kw.setdefault("bow", L.DOWN if not kw.get("pizz") else None)
-    return PlayedNote(pitch=pitch, start=start, end=end, **kw)
-
-
-def perf(notes: list[PlayedNote], duration: float, seed: int = 0) -> Performance:
-    return Performance("test", "synthetic", notes, duration, 120.0, seed=seed)
-
-
-def frame_db(x: np.ndarray, hop: int = 240) -> np.ndarray:
-    """RMS level in dB per 10-ms frame."""
-    n = len(x) // hop
-    return 10 * np.log10(np.mean(x[: n * hop].reshape(n, hop).astype(np.float64) ** 2, axis=1) + 1e-20)
-
-
-def seg(x: np.ndarray, t0: float, t1: float) -> np.ndarray:
-    return x[int(t0 * SR) : int(t1 * SR)]
-
-
-def power_db(x: np.ndarray) -> float:
-    return float(10 * np.log10(np.mean(x.astype(np.float64) ** 2) + 1e-20))
+from offline_train.score import Performance, PieceError
 
 
 def centroid(x: np.ndarray) -> float:
@@ -59,9 +31,6 @@ def centroid(x: np.ndarray) -> float:
     return float(np.sum(f * spec) / np.sum(spec))
 
 
-def f0_track(x: np.ndarray) -> np.ndarray:
-    """YIN f0 (Hz), 10-ms hop, no prior on the pitch beyond the violin's range."""
-    return librosa.yin(x.astype(np.float64), fmin=150, fmax=2500, sr=SR, frame_length=1024, hop_length=240)
 
 
 @pytest.fixture

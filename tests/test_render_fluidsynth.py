@@ -6,50 +6,30 @@ import builtins
 import os
 import sys
 
-import librosa
 import numpy as np
 import pytest
+from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 
 import offline_train.render as render_pkg
-from models import labels as L
 from offline_train.render import PEAK_DBFS, RenderError, available_sounds, render, strokes
 from offline_train.render import fluidsynth as F
-from offline_train.score import Performance, PlayedNote
+from offline_train.score import Performance
 
 pytestmark = pytest.mark.integration
 
-SR = 24_000
 MAIN = "fluid:violin"  # FluidR3 Violin 0:40, the reference sound of these tests
-STRING_OF = {62: L.D, 67: L.G, 69: L.A, 71: L.A, 74: L.A, 76: L.E, 81: L.E}
 
 
-def note(pitch: int, start: float, end: float, **kw) -> PlayedNote:
-    kw.setdefault("string", STRING_OF.get(pitch, L.A))
-    kw.setdefault("position", 0)
-    kw.setdefault("finger", 1)
-    kw.setdefault("bow", L.DOWN if not kw.get("pizz") else None)
-    return PlayedNote(pitch=pitch, start=start, end=end, **kw)
 
 
-def perf(notes: list[PlayedNote], duration: float) -> Performance:
-    return Performance("test", "synthetic", notes, duration, 120.0)
 
 
-def seg(x: np.ndarray, t0: float, t1: float) -> np.ndarray:
-    return x[int(t0 * SR) : int(t1 * SR)]
 
 
-def power_db(x: np.ndarray) -> float:
-    return float(10 * np.log10(np.mean(x.astype(np.float64) ** 2) + 1e-20))
 
 
-def frame_db(x: np.ndarray, hop: int = 240) -> np.ndarray:
-    n = len(x) // hop
-    return 10 * np.log10(np.mean(x[: n * hop].reshape(n, hop).astype(np.float64) ** 2, axis=1) + 1e-20)
 
 
-def f0_track(x: np.ndarray) -> np.ndarray:
-    return librosa.yin(x.astype(np.float64), fmin=150, fmax=2500, sr=SR, frame_length=1024, hop_length=240)
 
 
 @pytest.fixture(scope="module")
