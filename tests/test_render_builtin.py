@@ -12,6 +12,10 @@ from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 from models import labels as L
 from offline_train.render import (
     BOW_CHANGE_DIP_DB,
+    BOW_TILT_DB,
+    BOW_TILT_FULL_S,
+    DOWN_ACCENT_DB,
+    DOWN_ACCENT_S,
     PEAK_DBFS,
     RenderError,
     available_sounds,
@@ -96,7 +100,24 @@ def test_dynamics_dip_before_bow_change(scale: Performance) -> None:
     st = strokes(scale)[0]
     t = np.array([st.end - 0.2, st.end])
     d = dynamics_db(scale, st, t)
-    assert d[0] - d[1] == pytest.approx(BOW_CHANGE_DIP_DB, abs=1e-6)
+    span = st.end - st.start
+    tilt = BOW_TILT_DB * min(1.0, span / BOW_TILT_FULL_S) * 0.2 / span  # the bow direction's own slope
+    down = scale.notes[st.notes[0]].bow == L.DOWN
+    accent = DOWN_ACCENT_DB * np.exp(-(t - st.start) / DOWN_ACCENT_S) if down else np.zeros(2)
+    expected = BOW_CHANGE_DIP_DB + (tilt if down else -tilt) + accent[0] - accent[1]
+    assert d[0] - d[1] == pytest.approx(expected, abs=1e-6)
+
+
+def test_down_bows_fade_and_up_bows_grow() -> None:
+    """A real violin's down bow starts heavy at the frog and fades; an up bow grows towards the frog."""
+    t = np.linspace(0.1, 1.3, 200)
+    levels = {}
+    for bow in (L.DOWN, L.UP):
+        p = perf([note(69, 0.1, 1.3, bow=bow)], 1.6)
+        levels[bow] = dynamics_db(p, strokes(p)[0], t)
+    assert levels[L.DOWN][5] - levels[L.DOWN][-5] > 2.0
+    assert levels[L.UP][-5] - levels[L.UP][5] > 2.0
+    assert levels[L.DOWN][0] > levels[L.UP][0] + 2.0  # the heavier down-bow attack
 
 
 # --- output contract ---------------------------------------------------------------------------------

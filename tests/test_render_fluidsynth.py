@@ -11,6 +11,7 @@ import pytest
 from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 
 import offline_train.render as render_pkg
+from models import labels as L
 from offline_train.render import PEAK_DBFS, RenderError, available_sounds, render, strokes
 from offline_train.render import fluidsynth as F
 from offline_train.score import Performance
@@ -141,7 +142,7 @@ def test_slur_events_bend_small_intervals_and_overlap_large_ones() -> None:
 
 
 def test_expression_swells_on_long_notes_and_dips_before_bow_change() -> None:
-    p = perf([note(69, 0.1, 2.1), note(69, 2.1, 2.5)], 2.8)
+    p = perf([note(69, 0.1, 2.1, bow=L.UP), note(69, 2.1, 2.5)], 2.8)  # up: no down-bow accent at the start
     st = strokes(p)[0]
     ev = [(t, v) for t, kind, _, a, v in F._stroke_events(p, st, 0, st.end) if kind == F._CONTROL and a == 11]
     t = np.array([e[0] for e in ev])

@@ -54,6 +54,9 @@ LEVEL_GLIDE_S = 0.03  # s, level transition between slurred notes of different d
 DYNAMIC_RANGE_DB = 24.0  # dB between velocity 0 and velocity 1 (pp ≈ -18 dB, ff = 0 dB)
 SWELL_MIN_S = 0.6  # s, notes at least this long swell (messa di voce)
 SWELL_DB = 2.5  # dB, peak of the swell in the middle of a long note
+BOW_TILT_DB = 3.0  # dB over a whole-bow stroke: a down bow fades towards the tip, an up bow grows to the frog
+BOW_TILT_FULL_S = 1.2  # s, a stroke this long uses the whole bow (shorter strokes tilt proportionally less)
+DOWN_ACCENT_DB, DOWN_ACCENT_S = 2.0, 0.08  # the arm's weight at the frog: a down-bow attack is heavier
 VIBRATO_FADE_IN_S = 0.15  # s, vibrato depth rises over this after the vibrato onset
 VIBRATO_FADE_OUT_S = 0.03  # s, and falls to zero over this before the note ends
 A4_MIDI, A4_HZ = 69, 440.0
@@ -280,8 +283,10 @@ def dynamics_db(perf: Performance, stroke: Stroke, t: np.ndarray) -> np.ndarray:
     Each note's :func:`velocity_db` (glides of :data:`LEVEL_GLIDE_S` between slurred
     notes), plus (bowed notes only) a swell of up to :data:`SWELL_DB` in the middle of
     notes at least :data:`SWELL_MIN_S` long, minus up to :data:`BOW_CHANGE_DIP_DB`
-    over the last :data:`BOW_CHANGE_RAMP_S` when a bow change follows. No attack
-    or release.
+    over the last :data:`BOW_CHANGE_RAMP_S` when a bow change follows, plus the
+    bow direction's own colour, as on a real violin: a down bow starts heavier
+    (:data:`DOWN_ACCENT_DB`) and fades towards the tip, an up bow grows towards the
+    frog (:data:`BOW_TILT_DB` over a whole-bow stroke). No attack or release.
     """
     starts, ends = note_spans(perf, stroke)
     vel = np.array([perf.notes[i].velocity for i in stroke.notes], dtype=np.float64)
@@ -293,6 +298,15 @@ def dynamics_db(perf: Performance, stroke: Stroke, t: np.ndarray) -> np.ndarray:
         lo, hi = np.searchsorted(t, [starts[j], ends[j]])
         u = (t[lo:hi] - starts[j]) / dur
         out[lo:hi] += SWELL_DB * np.sin(np.pi * u) ** 2
+    bow = perf.notes[stroke.notes[0]].bow
+    if not stroke.pizz and bow is not None:
+        span = max(stroke.end - stroke.start, 1e-6)
+        lo, hi = np.searchsorted(t, stroke.start), np.searchsorted(t, stroke.end, side="right")
+        u = np.clip((t[lo:hi] - stroke.start) / span, 0.0, 1.0)
+        tilt = BOW_TILT_DB * min(1.0, span / BOW_TILT_FULL_S)
+        out[lo:hi] += (-tilt if bow == L.DOWN else tilt) * (u - 0.5)
+        if bow == L.DOWN:
+            out[lo:hi] += DOWN_ACCENT_DB * np.exp(-(t[lo:hi] - stroke.start) / DOWN_ACCENT_S)
     if stroke.bow_change_after:
         ramp = min(BOW_CHANGE_RAMP_S, 0.5 * (stroke.end - stroke.start))
         lo = np.searchsorted(t, stroke.end - ramp)
