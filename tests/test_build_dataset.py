@@ -152,3 +152,18 @@ def test_bad_settings_are_clear_errors(tmp_path, capsys):
     assert "not a directory" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         B.main(["--out", str(tmp_path / "o")])  # no source at all
+
+
+def test_missing_fluidsynth_is_a_clear_error_before_any_work(shared_data, tmp_path, capsys, monkeypatch):
+    import offline_train.render as R
+
+    def no_library(renderer=None):
+        raise R.RenderError("FluidSynth library not found: install the Debian package libfluidsynth3")
+
+    monkeypatch.setattr(R, "available_sounds", no_library)
+    out = tmp_path / "o"
+    rc = B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--renderer", "fluidsynth"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--renderer fluidsynth" in err and "libfluidsynth3" in err
+    assert not out.exists()  # nothing started, nothing half-written
