@@ -88,21 +88,9 @@ def interpret(piece: Piece, seed: int = 0, cfg: Interpretation = DEFAULT) -> Per
     vel = level + cfg.phrase_swell * arch + rng.normal(0, cfg.note_jitter, len(notes))
     vel = np.clip(vel, 0.15, 1.0)
 
-    # chords: notes sharing an onset
-    chord = np.zeros(len(notes), dtype=int)
-    cid = 0
-    i = 0
-    while i < len(notes):
-        j = i
-        while j + 1 < len(notes) and notes[j + 1].onset == notes[i].onset:
-            j += 1
-        if j > i:
-            cid += 1
-            chord[i : j + 1] = cid
-        i = j + 1
-
     vib_rate = rng.uniform(*cfg.vibrato_rate_hz)
     played: list[PlayedNote] = []
+    n_chords = 0  # notes sharing an onset form a chord with an id > 0
     prev_group_end = -1.0  # seconds: end of the previous onset group
     prev_bow: int | None = None
     i = 0
@@ -111,6 +99,10 @@ def interpret(piece: Piece, seed: int = 0, cfg: Interpretation = DEFAULT) -> Per
         while j + 1 < len(notes) and notes[j + 1].onset == notes[i].onset:
             j += 1
         group = range(i, j + 1)
+        chord = 0
+        if j > i:
+            n_chords += 1
+            chord = n_chords
         head = notes[i]
         start = float(t_on[i])
         contiguous = abs(start - prev_group_end) < 1e-6
@@ -134,7 +126,7 @@ def interpret(piece: Piece, seed: int = 0, cfg: Interpretation = DEFAULT) -> Per
                 PlayedNote(
                     pitch=n.pitch, start=start, end=end, string=n.string, position=n.position,
                     finger=n.finger, bow=None if n.pizz else n.bow, velocity=float(vel[k]),
-                    new_stroke=new_stroke, pizz=n.pizz, harmonic=n.harmonic, chord=int(chord[k]),
+                    new_stroke=new_stroke, pizz=n.pizz, harmonic=n.harmonic, chord=chord,
                     vibrato_rate=float(vib_rate + rng.normal(0, 0.25)) if vibrato else 0.0,
                     vibrato_depth=float(rng.uniform(*cfg.vibrato_depth_st)) if vibrato else 0.0,
                     vibrato_onset=float(min(0.15, 0.3 * dur)),

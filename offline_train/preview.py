@@ -863,6 +863,14 @@ def _raw_input(size: tuple[int, int], fps: float) -> list[str]:
             "-i", "pipe:0"]
 
 
+def _clip_setup(clip: Clip, start: float, duration: float, fps: float, scale: float):
+    """Checked [start, end) s, the data frame of each output frame, and the figure of an animation."""
+    start, end = clip_range(clip, start, duration)
+    if not fps > 0:
+        raise PreviewError(f"fps must be positive, got {fps}")
+    return start, end, output_frames(clip, start, end, fps), PreviewFigure(clip, scale)
+
+
 def render_gif(clip: Clip, out: str | Path, start: float = 0.0, duration: float = DEFAULT_DURATION_S,
                fps: float = DEFAULT_GIF_FPS, scale: float = GIF_SCALE, progress: bool = True) -> RenderResult:
     """Write [start, start + duration) s (end clamped to the file) as a looping GIF at ``fps``.
@@ -872,11 +880,7 @@ def render_gif(clip: Clip, out: str | Path, start: float = 0.0, duration: float 
     """
     from PIL import Image
 
-    start, end = clip_range(clip, start, duration)
-    if not fps > 0:
-        raise PreviewError(f"fps must be positive, got {fps}")
-    frames = output_frames(clip, start, end, fps)
-    fig = PreviewFigure(clip, scale)
+    start, end, frames, fig = _clip_setup(clip, start, duration, fps, scale)
     out = Path(out)
     with tempfile.TemporaryDirectory() as tmp:
         samples = frames[np.linspace(0, len(frames) - 1, min(4, len(frames))).astype(int)]
@@ -909,11 +913,7 @@ def render_mp4(clip: Clip, out: str | Path, start: float = 0.0, duration: float 
     """
     import soundfile as sf
 
-    start, end = clip_range(clip, start, duration)
-    if not fps > 0:
-        raise PreviewError(f"fps must be positive, got {fps}")
-    frames = output_frames(clip, start, end, fps)
-    fig = PreviewFigure(clip, scale)
+    start, end, frames, fig = _clip_setup(clip, start, duration, fps, scale)
     out = Path(out)
     a = int(round(start * clip.sr))
     n_samples = int(round(len(frames) / fps * clip.sr))
