@@ -32,6 +32,8 @@ system-deps:
 	fi
 
 demo: setup
+	@[ -d "$(DATA)/ytvf" ] || { echo "demo: expected the YTVF annotations at $(DATA)/ytvf" \
+	  "(../shared/data beside the checkout; elsewhere: make demo DATA=/path/to/data)"; exit 2; }
 	$(PY) -m offline_train.build_dataset --ytvf $(DATA)/ytvf --out $(OUT)/demo-data --pieces 3 --renderer builtin
 	$(PY) -m offline_train.preview "$$(ls $(OUT)/demo-data/train/*.npz | head -n 1)" --out $(OUT)/demo-preview.png
 	$(PY) -m offline_train.preview "$$(ls $(OUT)/demo-data/train/*.npz | head -n 1)" --out $(OUT)/demo-preview.gif
