@@ -45,8 +45,47 @@ class StreamingStack(nn.Module):
         self.bf, self.motion, self.cfg = bf.eval(), motion.eval(), bf.cfg
         self.register_buffer("mel_mean", torch.as_tensor(mel_mean, dtype=torch.float32))
         self.register_buffer("mel_std", torch.as_tensor(mel_std, dtype=torch.float32))
-        self.specs = self._state_specs()
         self.eval()  # the step graph is inference only (BatchNorm running stats, no dropout)
+        self.specs = self._state_specs()
+        w, b = self._fused_joint_layer()
+        self.register_buffer("joint_w", w)
+        self.register_buffer("joint_b", b)
+        if self.cfg.shared_trunk:
+            for name, t in zip(("head_w1", "head_b1", "head_w2", "head_b2"), self._fused_heads(), strict=True):
+                self.register_buffer(name, t)
+
+    @torch.no_grad()
+    def _fused_heads(self) -> tuple[torch.Tensor, ...]:
+        """The four heads on a shared trunk as two matrices: first layers side by side, second
+        layers block-diagonal (exact). Returns W1 (H, ΣF), b1, W2 (ΣF, 27), b2."""
+        heads = [self.bf.heads[h].net for h in L.HEADS]
+        w1 = torch.cat([hd[0].weight for hd in heads]).T
+        b1 = torch.cat([hd[0].bias for hd in heads])
+        w2 = torch.block_diag(*[hd[2].weight for hd in heads]).T
+        b2 = torch.cat([hd[2].bias for hd in heads])
+        return w1.contiguous(), b1, w2.contiguous(), b2
+
+    @torch.no_grad()
+    def _fused_joint_layer(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The branch output layers and :meth:`MotionNet.assemble` as one affine map.
+
+        Both are affine (the roots' positions are sums of earlier outputs), so
+        joints = concat(branch LSTM outputs) @ W + b exactly; probing with the
+        zero vector and the unit vectors reads W (D, 225) and b (225,) off the
+        torch model. In the step graph this replaces ~170 small gather/stack
+        nodes with one MatMul (about half the step time).
+        """
+        m = self.motion
+        sizes = [m.lstms[n].hidden_size for n in m.branch_names]
+        d = sum(sizes)
+        probe = torch.cat([torch.zeros(1, d), torch.eye(d)])[None]  # (1, 1 + D, D)
+        parts, o = {}, 0
+        for name, h in zip(m.branch_names, sizes, strict=True):
+            parts[name] = m.outs[name](probe[..., o:o + h])
+            o += h
+        out = m.assemble(parts).reshape(1 + d, -1).double()  # (1 + D, 225)
+        b = out[0]
+        return (out[1:] - b).float(), b.float()
 
     # ------------------------------------------------------------------ states
     def _state_specs(self) -> list[tuple[str, tuple[int, ...]]]:
@@ -92,19 +131,21 @@ class StreamingStack(nn.Module):
         x = (mel - self.mel_mean) / self.mel_std  # (1, n, M)
         if self.cfg.shared_trunk:
             y = self._trunk_step(self.bf.trunks[0], x, st, 0, new)
-            logits = {h: self.bf.heads[h](y) for h in L.HEADS}
+            z = nn.functional.leaky_relu(y @ self.head_w1 + self.head_b1, 0.01) @ self.head_w2 + self.head_b2
+            logits = dict(zip(L.HEADS, torch.split(z, [L.N_CLASSES[h] for h in L.HEADS], -1), strict=True))
         else:
             logits = {h: self.bf.heads[h](self._trunk_step(self.bf.trunks[i], x, st, i, new))
                       for i, h in enumerate(L.HEADS)}
         post = {h: torch.softmax(logits[h], dim=-1) for h in L.HEADS}  # (1, n, C) each
         m = self.motion
         emb = torch.cat([m.emb_onehot(torch.cat([post[h] for h in L.HEADS], -1)), m.emb_mel(x)], -1)
-        parts = {}
+        ys = []
         for name in m.branch_names:
-            y, (hh, cc) = m.lstms[name](emb, (st[f"motion_{name}_h"], st[f"motion_{name}_c"]))
+            yb, (hh, cc) = m.lstms[name](emb, (st[f"motion_{name}_h"], st[f"motion_{name}_c"]))
             new[f"motion_{name}_h"], new[f"motion_{name}_c"] = hh, cc
-            parts[name] = m.outs[name](y)
-        joints = m.assemble(parts)  # (1, n, 75, 3)
+            ys.append(yb)
+        y = torch.cat(ys, -1)
+        joints = (y @ self.joint_w + self.joint_b).reshape(1, -1, S.N_JOINTS, 3)
         return (*[post[h] for h in L.HEADS], joints, *[new[name] for name, _ in self.specs])
 
     @torch.no_grad()

@@ -173,7 +173,10 @@ class StreamingLogMel:
         if k <= 0:
             self._buf = buf
             return np.empty((0, self.cfg.n_mels), dtype=np.float32)
-        views = np.lib.stride_tricks.sliding_window_view(buf[: (k - 1) * hop + n_fft], n_fft)[::hop]
+        if k == 1:  # the live case (a block of at most one hop): no strided view to build
+            views = buf[None, :n_fft]
+        else:
+            views = np.lib.stride_tricks.sliding_window_view(buf[: (k - 1) * hop + n_fft], n_fft)[::hop]
         frames = _kernel(views, self.cfg)
         self._buf = buf[k * hop :]
         self.frames_out += k

@@ -36,6 +36,10 @@ RUNS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("la4", ("--form", "causal", "--lookahead", "4")),
 )
 
+#: the bow-direction head's loss weight: bow direction is the weakest head (its cues, the dynamics
+#: within a stroke, are small); weighting it 3 raised it and string on YTVF validation and test
+BOW_WEIGHT = 3.0
+
 
 def _py(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
@@ -49,7 +53,7 @@ def train_run(name: str, extra: tuple[str, ...], a) -> float:
     out.mkdir(parents=True, exist_ok=True)
     cmd = _py("offline_train.train", "--data", str(a.data), "--out", str(out), "--preset", "rt",
               "--steps", str(a.steps), "--val-every", str(a.val_every), "--threads", str(a.threads),
-              "--balance", "source", *extra)
+              "--balance", "source", "--bow-weight", str(a.bow_weight), *extra)
     print(f"pipeline: {name}: {' '.join(cmd[2:])} (log {out / 'train.log'})", flush=True)
     t0 = time.perf_counter()
     with open(out / "train.log", "w") as log:
@@ -79,6 +83,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=Path, default=Path("runs/default"), help="folder for the run folders")
     ap.add_argument("--steps", type=int, default=3000, help="training steps per stage")
     ap.add_argument("--val-every", type=int, default=1500)
+    ap.add_argument("--bow-weight", type=float, default=BOW_WEIGHT,
+                    help="weight of the bow-direction head in the bowing/fingering loss")
     ap.add_argument("--jobs", type=int, default=2, help="trainings at once")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per training")
     ap.add_argument("--dtw-stride", type=int, default=4, help="DTW on every n-th frame (exact DTW is O(T²))")
@@ -124,7 +130,8 @@ def main(argv=None) -> int:
         md_y = (a.runs / "eval-ytvf" / "eval.md").read_text()
         (a.ship / "default.eval.md").write_text(
             "# The default model's evaluation\n\n"
-            f"Trained by `python -m offline_train.pipeline --data {a.data} --steps {a.steps}`; "
+            f"Trained by `python -m offline_train.pipeline --data {a.data} --steps {a.steps} "
+            f"--bow-weight {a.bow_weight:g}`; "
             + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread).\n\n"
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"

@@ -87,14 +87,17 @@ def build_model(stage: str, cfg: NetConfig, stats: Stats, device, kind: str = ST
     return m.to(device)
 
 
-def bf_loss(logits: dict[str, torch.Tensor], lab: torch.Tensor, k: int) -> torch.Tensor:
-    """Cross-entropy summed over heads; with look-ahead k the output at t answers for t - k."""
+def bf_loss(logits: dict[str, torch.Tensor], lab: torch.Tensor, k: int,
+            weights: dict[str, float] | None = None) -> torch.Tensor:
+    """Cross-entropy summed over heads (each times ``weights[head]``, default 1); with look-ahead k
+    the output at t answers for t - k."""
     W = lab.shape[1] - k
     loss = torch.zeros((), device=lab.device)
     for h, head in enumerate(L.HEADS):
         lg = logits[head][:, k:]  # (B, W, C)
         target = lab[:, :W, h].reshape(-1).long()
-        loss = loss + nn.functional.cross_entropy(lg.reshape(-1, lg.shape[-1]), target)
+        w = 1.0 if weights is None else weights.get(head, 1.0)
+        loss = loss + w * nn.functional.cross_entropy(lg.reshape(-1, lg.shape[-1]), target)
     return loss
 
 
@@ -290,7 +293,8 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         mel, lab, jts = sample_windows(train, batch, a.window + k, rng, weights)
         if stage == "bf":
             x = torch.as_tensor(stats.norm_mel(mel)).to(device)
-            loss = bf_loss(ddp(x), torch.as_tensor(lab.astype(np.int64)).to(device), k)
+            loss = bf_loss(ddp(x), torch.as_tensor(lab.astype(np.int64)).to(device), k,
+                           {"bow": getattr(a, "bow_weight", 1.0)})
         else:
             mel_in, lab_in, jts_out = motion_inputs(mel, lab, jts, k)
             x = torch.as_tensor(stats.norm_mel(mel_in)).to(device)
@@ -333,6 +337,8 @@ def parse_args(argv=None):
     ap.add_argument("--balance", choices=BALANCE, default="length",
                     help="draw training windows in proportion to take length, or with every source "
                          "(ytvf, tnua, music21) given an equal share")
+    ap.add_argument("--bow-weight", type=float, default=1.0,
+                    help="weight of the bow-direction head in the bowing/fingering loss (others 1)")
     ap.add_argument("--lr", type=float, default=LR)
     ap.add_argument("--val-every", type=int, default=VAL_EVERY)
     ap.add_argument("--seed", type=int, default=0)

@@ -11,8 +11,9 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
 3. *real-time factor on one core*: the whole engine unpaced (features, model,
    smoothing, OSC encoding and sending) pinned to one CPU, wall time / audio
    time;
-4. *concurrent streams*: N independent engine processes (one thread each)
-   replaying in real time at once; N is doubled, then refined, up to
+4. *concurrent streams*: N independent engine processes (one thread each),
+   loaded first and then replaying in real time together; N is doubled,
+   then refined, up to
    ``--max-streams``; a stream keeps real time when it answers and sends
    every frame of its replay and skips none to catch up (its worst p99
    latency is printed beside);
@@ -33,6 +34,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -45,36 +47,53 @@ DEMO = Path(__file__).resolve().parent / "demo"
 DEMO_AUDIO = DEMO / "demo.ogg"
 DEMO_TRUTH = DEMO / "demo_truth.npz"
 RESPONSE_WINDOW_S = 0.5
+STARTUP_TIMEOUT_S = 120.0  # s, the concurrent-streams bench waits this long for its processes to load
+
+
+_DRAIN_CODE = """
+import socket, sys, threading
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+s.bind(("127.0.0.1", 0))
+s.settimeout(0.2)
+print(s.getsockname()[1], flush=True)
+stop = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+n = nbytes = 0
+while not stop.is_set():
+    try:
+        nbytes += len(s.recv(65536))
+        n += 1
+    except (TimeoutError, OSError):
+        pass
+print(n, nbytes, flush=True)
+"""
 
 
 class Drain:
-    """A local UDP receiver that reads and counts datagrams in a thread (the far end of the bench's OSC)."""
+    """A local UDP receiver in its own process that counts datagrams (the far end of the bench's OSC).
+
+    A process of its own, as a real receiver (Unity, TouchDesigner) is: a
+    receiving thread inside the engine's interpreter would compete with it for
+    the GIL and add its waits to the measured latency.
+    """
 
     def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
+        self.proc = subprocess.Popen([sys.executable, "-c", _DRAIN_CODE], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None
+        self.port = int(self.proc.stdout.readline())
         self.count = 0
         self.bytes = 0
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, OSError):
-                continue
-            self.count += 1
-            self.bytes += len(data)
 
     def close(self) -> None:
-        self._stop.set()
-        self.thread.join(1.0)
-        self.sock.close()
+        """Stop the receiver and read its counts."""
+        if self.proc.poll() is not None:
+            return
+        out, _ = self.proc.communicate("", timeout=10)
+        parts = out.split()
+        if len(parts) >= 2:
+            self.count, self.bytes = int(parts[0]), int(parts[1])
 
 
 def _engine(model: Path, sinks, *, threads: int, max_lag_s):
@@ -111,8 +130,13 @@ def step_cost(model: Path, frames: int = 3000, threads: int = 1) -> dict:
     return h.summary()
 
 
-def paced_replay(model: Path, seconds: float, threads: int = 1) -> tuple[dict, np.ndarray]:
-    """Paced replay of the looped demo for ``seconds``; returns the stats and the per-frame latencies (ms)."""
+def paced_replay(model: Path, seconds: float, threads: int = 1,
+                 ready: Callable[[], None] | None = None) -> tuple[dict, np.ndarray]:
+    """Paced replay of the looped demo for ``seconds``; returns the stats and the per-frame latencies (ms).
+
+    ``ready``: called once the engine is loaded and warmed up, just before the
+    replay's clock starts (the concurrent-streams bench waits there for all).
+    """
     from .sources import FileSource
 
     drain = Drain()
@@ -127,6 +151,8 @@ def paced_replay(model: Path, seconds: float, threads: int = 1) -> tuple[dict, n
 
     eng = _engine(model, [sink, Probe()], threads=threads, max_lag_s=0.25)
     src = FileSource(DEMO_AUDIO, paced=True, loop=True, duration=None)
+    if ready is not None:
+        ready()
     stop = threading.Timer(seconds, eng.stop)
     stop.start()
     try:
@@ -176,24 +202,43 @@ def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
     return {"rtf": wall / audio_s, "audio_s": audio_s, "wall_s": wall, "pinned_to_one_cpu": pinned}
 
 
-def _stream_worker(model: str, seconds: float, result: str) -> None:
-    st, _ = paced_replay(Path(model), seconds)
+def _stream_worker(model: str, seconds: float, result: str, go: str) -> None:
+    """One stream of :func:`streams_ok`: load, say so (``result``.ready), wait for the ``go`` file, replay."""
+    def ready() -> None:
+        Path(result + ".ready").touch()
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not Path(go).exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    st, _ = paced_replay(Path(model), seconds, ready=ready)
     Path(result).write_text(json.dumps(st))
 
 
 def streams_ok(model: Path, n: int, seconds: float) -> tuple[bool, list[dict]]:
-    """n engine processes at once; True when every one dropped nothing and kept p99 under a frame."""
+    """n engine processes replaying at once; True when every one answered every frame and dropped none.
+
+    The processes load (imports, model, warm-up) first and start their
+    replays together once all are loaded, so what is measured is n streams
+    running side by side, not n interpreters starting at once.
+    """
     with tempfile.TemporaryDirectory() as tmp:
         procs = []
+        go = Path(tmp) / "go"
         for i in range(n):
             res = Path(tmp) / f"{i}.json"
             code = ("import sys; from realtime.bench import _stream_worker; "
-                    f"_stream_worker({str(model)!r}, {seconds}, {str(res)!r})")
+                    f"_stream_worker({str(model)!r}, {seconds}, {str(res)!r}, {str(go)!r})")
             procs.append((subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
                                            stderr=subprocess.PIPE), res))
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while time.monotonic() < deadline and not all(
+                Path(str(res) + ".ready").exists() or p.poll() is not None for p, res in procs):
+            time.sleep(0.05)
+        time.sleep(0.5)  # the last loaded ones leave their warm-up
+        go.touch()
         out: list[dict] = []
         for p, res in procs:
-            _, err = p.communicate(timeout=seconds + 120)
+            _, err = p.communicate(timeout=seconds + STARTUP_TIMEOUT_S)
             if p.returncode or not res.exists():
                 out.append({"error": err.decode(errors="replace")[-500:]})
             else:
