@@ -51,7 +51,8 @@ class StreamingStack(nn.Module):
         self.register_buffer("joint_w", w)
         self.register_buffer("joint_b", b)
         if self.cfg.shared_trunk:
-            for name, t in zip(("head_w1", "head_b1", "head_w2", "head_b2"), self._fused_heads(), strict=True):
+            names = ("head_w1", "head_b1", "head_w2", "head_b2")
+            for name, t in zip(names, self._fused_heads(), strict=True):
                 self.register_buffer(name, t)
 
     @torch.no_grad()
