@@ -77,7 +77,7 @@ class StreamingStack(nn.Module):
         nodes with one MatMul (about half the step time).
         """
         m = self.motion
-        sizes = [m.lstms[n].hidden_size for n in m.branch_names]
+        sizes: list[int] = [int(m.lstms[n].hidden_size) for n in m.branch_names]
         d = sum(sizes)
         probe = torch.cat([torch.zeros(1, d), torch.eye(d)])[None]  # (1, 1 + D, D)
         parts, o = {}, 0
