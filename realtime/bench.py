@@ -129,17 +129,19 @@ def step_cost(model: Path, frames: int = 3000, threads: int = 1) -> dict:
     return h.summary()
 
 
-def paced_replay(model: Path, seconds: float, threads: int = 1,
-                 ready: Callable[[], None] | None = None) -> tuple[dict, np.ndarray]:
+def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[[], None] | None = None,
+                 port: int | None = None) -> tuple[dict, np.ndarray]:
     """Paced replay of the looped demo for ``seconds``; returns the stats and the per-frame latencies (ms).
 
     ``ready``: called once the engine is loaded and warmed up, just before the
     replay's clock starts (the concurrent-streams bench waits there for all).
+    ``port``: send the OSC to this local receiver (default: a :class:`Drain` of
+    its own, whose count is returned as ``received_datagrams``).
     """
     from .sources import FileSource
 
-    drain = Drain()
-    out, sink = _osc_sink(drain.port)
+    drain = Drain() if port is None else None
+    out, sink = _osc_sink(drain.port if drain is not None else port)
     lat: list[float] = []
 
     class Probe:
@@ -160,10 +162,11 @@ def paced_replay(model: Path, seconds: float, threads: int = 1,
         stop.cancel()
         src.close()
         out.close()
-        time.sleep(0.3)
-        drain.close()
+        if drain is not None:
+            time.sleep(0.3)
+            drain.close()
     st = eng.stats.to_json()
-    st["received_datagrams"] = drain.count
+    st["received_datagrams"] = drain.count if drain is not None else None
     st["seconds"] = seconds
     return st, np.array(lat)
 
@@ -201,7 +204,7 @@ def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
     return {"rtf": wall / audio_s, "audio_s": audio_s, "wall_s": wall, "pinned_to_one_cpu": pinned}
 
 
-def _stream_worker(model: str, seconds: float, result: str, go: str) -> None:
+def _stream_worker(model: str, seconds: float, result: str, go: str, port: int) -> None:
     """One stream of :func:`streams_ok`: load, say so (``result``.ready), wait for the ``go`` file, replay."""
     def ready() -> None:
         Path(result + ".ready").touch()
@@ -209,7 +212,7 @@ def _stream_worker(model: str, seconds: float, result: str, go: str) -> None:
         while not Path(go).exists() and time.monotonic() < deadline:
             time.sleep(0.01)
 
-    st, _ = paced_replay(Path(model), seconds, ready=ready)
+    st, _ = paced_replay(Path(model), seconds, ready=ready, port=port)
     Path(result).write_text(json.dumps(st))
 
 
@@ -218,15 +221,17 @@ def streams_ok(model: Path, n: int, seconds: float) -> tuple[bool, list[dict]]:
 
     The processes load (imports, model, warm-up) first and start their
     replays together once all are loaded, so what is measured is n streams
-    running side by side, not n interpreters starting at once.
+    running side by side, not n interpreters starting at once. All send to
+    one receiver process (as to one Unity or TouchDesigner instance).
     """
+    drain = Drain()
     with tempfile.TemporaryDirectory() as tmp:
         procs = []
         go = Path(tmp) / "go"
         for i in range(n):
             res = Path(tmp) / f"{i}.json"
             code = ("import sys; from realtime.bench import _stream_worker; "
-                    f"_stream_worker({str(model)!r}, {seconds}, {str(res)!r}, {str(go)!r})")
+                    f"_stream_worker({str(model)!r}, {seconds}, {str(res)!r}, {str(go)!r}, {drain.port})")
             procs.append((subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
                                            stderr=subprocess.PIPE), res))
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
@@ -242,6 +247,7 @@ def streams_ok(model: Path, n: int, seconds: float) -> tuple[bool, list[dict]]:
                 out.append({"error": err.decode(errors="replace")[-500:]})
             else:
                 out.append(json.loads(res.read_text()))
+    drain.close()
     # real time: every frame of the replay answered and sent, none skipped to catch up
     expect = int(seconds * 60) - 2
     ok = all("error" not in r and r["dropped"] == 0 and r["frames"] >= expect for r in out)

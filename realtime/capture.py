@@ -27,8 +27,7 @@ from models import skeleton as S
 from models.features import SAMPLE_RATE, FeatureConfig, logmel
 
 from .errors import EngineError
-
-ADDR_JOINTS, ADDR_PLAYING = "/syncviolin/joints", "/syncviolin/playing"
+from .osc import ADDR_JOINTS, ADDR_PLAYING
 
 
 def parse(data: bytes) -> list[tuple[str, list]]:

@@ -52,6 +52,7 @@ IMMEDIATELY = 1  # OSC time tag "immediately"
 ADDR_JOINTS = "/syncviolin/joints"
 ADDR_PLAYING = "/syncviolin/playing"
 ADDR_JOINT = "/syncviolin/joint/"  # + joint name
+ADDR_EVENT = "/syncviolin/event/"  # + bow | string | note
 ADDR_EVENT_BOW = "/syncviolin/event/bow"
 ADDR_EVENT_STRING = "/syncviolin/event/string"
 ADDR_EVENT_NOTE = "/syncviolin/event/note"

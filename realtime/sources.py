@@ -142,6 +142,9 @@ class Resampler:
 # ---- files ---------------------------------------------------------------------------------------------
 
 
+READ_AHEAD = 8192  # frames a file reader takes from libsndfile at once
+
+
 class _Reader:
     """Sequential reader of one segment of a file: ``read(n)`` → (m ≤ n, ch) float32, m == 0 at the end.
 
@@ -164,6 +167,8 @@ class _Reader:
 
 
 class _SoundFileReader(_Reader):
+    """Reads ahead :data:`READ_AHEAD` frames at a time (one libsndfile call, not one per block)."""
+
     def __init__(self, f: Any, first: int, frames: int) -> None:
         self._f = f
         self.samplerate = int(f.samplerate)
@@ -174,17 +179,21 @@ class _SoundFileReader(_Reader):
         self.rewind()
 
     def read(self, n: int) -> np.ndarray:
-        m = min(n, self._left)
-        data = self._f.read(m, dtype="float32", always_2d=True) if m > 0 else None
-        if data is None or data.shape[0] == 0:
-            self._left = 0
-            return np.zeros((0, self.channels), np.float32)
-        self._left -= data.shape[0]
-        return data
+        have = len(self._ahead) - self._pos
+        if have < n and self._left > 0:  # top up: a block is whole unless the segment ends
+            m = min(max(n, READ_AHEAD), self._left)
+            data = self._f.read(m, dtype="float32", always_2d=True)
+            self._left = self._left - data.shape[0] if data.shape[0] else 0
+            self._ahead = np.concatenate([self._ahead[self._pos :], data]) if have else data
+            self._pos = 0
+        out = self._ahead[self._pos : self._pos + n]
+        self._pos += out.shape[0]
+        return out
 
     def rewind(self) -> None:
         self._f.seek(self._first)
         self._left = self.frames
+        self._ahead, self._pos = np.zeros((0, self.channels), np.float32), 0
 
     def close(self) -> None:
         self._f.close()

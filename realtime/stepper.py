@@ -77,7 +77,7 @@ class Stepper:
         except ModelFileError as e:
             raise EngineError(str(e)) from e
         self._check_graph()
-        self._out_names = [o.name for o in self.session.get_outputs()]
+        self._out_names = list(L.HEADS) + ["joints"] + [OUT_STATE + n[len(IN_STATE):] for n in self._states]
         self.reset()
 
     # ------------------------------------------------------------ contract
@@ -124,11 +124,11 @@ class Stepper:
         if x.ndim != 2 or x.shape[1] != self.info.features.n_mels or not len(x):
             raise ValueError(f"expected mel frames (n >= 1, {self.info.features.n_mels}), got {x.shape}")
         feed = {"mel": x[None], **self.state}
-        res = dict(zip(self._out_names, self.session.run(self._out_names, feed), strict=True))
-        for name in self._states:
-            self.state[name] = res[OUT_STATE + name[len(IN_STATE):]]
+        res = self.session.run(self._out_names, feed)  # heads, joints, then the states in input order
+        n_heads = len(L.HEADS)
+        self.state = dict(zip(self.state, res[n_heads + 1:], strict=True))
         self.frames_in += len(x)
-        joints = res["joints"][0]
+        joints = res[n_heads][0]
         if joints.shape[1:] != (S.N_JOINTS, 3):
             raise EngineError(f"{self.path}: joints output has shape {joints.shape}, expected (n, 75, 3)")
-        return StepOutput({h: res[h][0] for h in L.HEADS}, joints)
+        return StepOutput({h: r[0] for h, r in zip(L.HEADS, res, strict=False)}, joints)

@@ -29,14 +29,9 @@ from models.labels import HEADS
 from models.skeleton import COORD_PRESETS, INDEX, N_JOINTS, native_coords
 
 from ..errors import EngineError
+from ..osc import ADDR_EVENT, ADDR_JOINT, ADDR_JOINTS, ADDR_PLAYING, ADDR_STATUS
+from ..osc import ADDR_EVENT_NOTE as ADDR_NOTE
 from .server import ViewerServer
-
-ADDR_JOINTS = "/syncviolin/joints"
-ADDR_PLAYING = "/syncviolin/playing"
-ADDR_JOINT = "/syncviolin/joint/"
-ADDR_NOTE = "/syncviolin/event/note"
-ADDR_STATUS = "/syncviolin/status"
-ADDR_EVENT = "/syncviolin/event/"
 
 
 def to_native(joints: np.ndarray, preset: str) -> np.ndarray:
