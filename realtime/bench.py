@@ -141,7 +141,7 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     from .sources import FileSource
 
     drain = Drain() if port is None else None
-    out, sink = _osc_sink(drain.port if drain is not None else port)
+    out, sink = _osc_sink(drain.port if drain is not None else int(port or 0))
     lat: list[float] = []
 
     class Probe:

@@ -176,6 +176,8 @@ class _SoundFileReader(_Reader):
         self._first = first
         self.frames = frames
         self._left = frames
+        self._ahead: np.ndarray = np.zeros((0, self.channels), np.float32)  # read, not yet handed out
+        self._pos = 0
         self.rewind()
 
     def read(self, n: int) -> np.ndarray:
