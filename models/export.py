@@ -183,6 +183,7 @@ def metadata(cfg: NetConfig, feat: FeatureConfig, mel_mean, mel_std, training_da
         "label_layout": json.dumps(label_layout()),
         "net_config": json.dumps(cfg.to_dict()),
         "training_data": training_data,
+        "weights": "float32",
     }
     md.update({k: str(v) for k, v in (extra or {}).items()})
     return md
@@ -213,3 +214,32 @@ def export_onnx(stack: StreamingStack, path: str, md: dict[str, str]) -> None:
         p.key, p.value = k, v
     onnx.checker.check_model(model)
     onnx.save(model, path)
+
+
+def quantize_int8(src: str, dst: str) -> None:
+    """Dynamic int8 quantization of a step graph's MatMul and LSTM weights (onnxruntime.quantization).
+
+    Weights are stored as int8 with a scale per tensor, activations are
+    quantized on the fly: the file is about 4× smaller and fits a core's L2
+    cache, which roughly halves the onnxruntime step. The contract (names,
+    shapes, states, metadata) is unchanged; the metadata key ``weights``
+    becomes ``int8``. Outputs differ from the float graph by quantization
+    error: ``offline_train.export --int8`` measures it against the torch model.
+    """
+    import logging
+
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # quantize_dynamic logs advice about pre-processing that does not apply
+    try:
+        quantize_dynamic(src, dst, weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "LSTM"])
+    finally:
+        root.setLevel(level)
+    model = onnx.load(dst)
+    for p in model.metadata_props:
+        if p.key == "weights":
+            p.value = "int8"
+    onnx.save(model, dst)

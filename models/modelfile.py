@@ -45,6 +45,11 @@ class ModelInfo:
     def sample_rate(self) -> int:
         return self.features.sample_rate
 
+    @property
+    def weights(self) -> str:
+        """``float32``, or ``int8`` for a file quantized by ``offline_train.export --int8``."""
+        return self.raw.get("weights", "float32")
+
 
 def label_layout() -> dict:
     return {"heads": list(L.HEADS), "classes": {h: list(c) for h, c in L.CLASSES.items()}}

@@ -1,7 +1,8 @@
 """Evaluate trained runs on whole test takes, side by side with the baselines (DESIGN.md §11).
 
     python -m offline_train.evaluate --data DIR --causal RUN [--bidirectional RUN]
-        [--baseline NAME=RUN ...] [--latency-sweep K=RUN ...] [--split test] --out DIR
+        [--baseline NAME=RUN ...] [--latency-sweep K=RUN ...] [--model-file NAME=FILE.onnx ...]
+        [--split test] --out DIR
         [--dtw-stride N] [--no-pitch-baseline] [--device cpu|cuda]
 
 DIR is a ``build_dataset`` output (or the authors' layout: no audio there, so
@@ -25,6 +26,12 @@ they are compared with the truth in metres.
 Euro smoothing: what the engine streams (the other rows are raw network output,
 as in the paper).
 
+``--model-file NAME=FILE.onnx`` evaluates an exported streaming model file
+(the shipped ``default.onnx``, an int8 one) exactly as the engine runs it:
+onnxruntime through :class:`realtime.stepper.Stepper`, the take's log-mel fed
+in blocks of :data:`MODEL_FILE_BLOCK` frames with the states carried; raw
+joints, beside ``causal`` (``model_files`` {name: …} in ``eval.json``).
+
 Baselines that need no training: ``mean_pose`` (the training split's mean
 pose on every frame) and ``pitch_lowest_position`` (bowing/fingering from a
 pitch tracker and the lowest-position rule, :func:`pitch_lowest_position`).
@@ -36,7 +43,7 @@ performer / sound never occurs in the training split, which is how
 generalisation shows.
 
 OUT gets ``eval.json`` (top level: ``causal``, ``bidirectional`` when given,
-``baselines`` {name: …}, ``latency_sweep`` when given, ``meta``), ``eval.md``
+``baselines`` {name: …}, ``model_files`` and ``latency_sweep`` when given, ``meta``), ``eval.md``
 (the tables), ``l1_groups.png`` (per-joint-group L1 of every model),
 ``trajectory_right_wrist.png`` (x, y, z of the right wrist over ~10 s, true vs
 causal vs bidirectional) and, with a sweep, ``latency_sweep.png``.
@@ -88,6 +95,7 @@ MAIN_ROWS = (  # (key, label) of the side-by-side table; acc_* rows are added pe
 )
 GROUP_KINDS = ("condition", "performer", "sound", "piece")
 MEAN_POSE, PITCH_BASELINE = "mean_pose", "pitch_lowest_position"  # the baselines that need no training
+MODEL_FILE_BLOCK = 64  # frames per onnxruntime call when a model file is evaluated
 STREAMED = "causal_streamed"  # the causal joints through the engine's One Euro smoothing, as streamed
 SEEN, HELD_PERFORMER, HELD_SOUND, HELD_BOTH = ("seen", "held_out_performer", "held_out_sound",
                                                "held_out_performer_and_sound")
@@ -246,6 +254,34 @@ def predict(run: Run, take: Take, device, bf_run: Run | None = None) -> tuple[np
     run.motion.eval()
     joints = run.motion(torch.as_tensor(post, dtype=torch.float32)[None].to(device), mel)[0]
     return TR.align_lookahead(joints.double().cpu().numpy(), run.cfg.lookahead) * take.scale, labels
+
+
+def open_model_file(path: Path, fps: int):
+    """A :class:`realtime.stepper.Stepper` of a streaming model file, checked against the takes' fps."""
+    from realtime.errors import EngineError
+    from realtime.stepper import Stepper
+
+    try:
+        st = Stepper(path)
+    except EngineError as e:
+        raise EvalError(f"--model-file {path}: {e}") from e
+    if st.fps != fps:
+        raise EvalError(f"--model-file {path}: a {st.fps} fps model; the takes are {fps} fps")
+    return st
+
+
+def predict_model_file(stepper, take: Take) -> tuple[np.ndarray, np.ndarray]:
+    """A model file's answers for a whole take, streamed.
+
+    Returns joints (T, 75, 3) m of the take's player and codes (T, 4), aligned with the frames.
+    """
+    stepper.reset()
+    mel = take.mel.astype(np.float32)
+    outs = [stepper.step(mel[i : i + MODEL_FILE_BLOCK]) for i in range(0, len(mel), MODEL_FILE_BLOCK)]
+    k = stepper.lookahead
+    joints = TR.align_lookahead(np.concatenate([o.joints for o in outs]).astype(np.float64), k)
+    codes = TR.align_lookahead(np.concatenate([o.codes() for o in outs]), k)
+    return joints * take.scale, codes
 
 
 def smooth_as_streamed(joints: np.ndarray, fps: int) -> np.ndarray:
@@ -432,7 +468,8 @@ def add_take_metrics(name: str, runs_out: dict, et: EvalTake, joints: np.ndarray
 def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None = None,
              baselines: dict[str, Path] | None = None, sweep: dict[int, Path] | None = None,
              split: str = "test", dtw_stride: int = 1, pitch_baseline: bool = True,
-             device: str | None = None, sources: tuple[str, ...] | None = None, log=print) -> dict:
+             device: str | None = None, sources: tuple[str, ...] | None = None,
+             model_files: dict[str, Path] | None = None, log=print) -> dict:
     """Run the whole evaluation and write OUT (see the module docstring); returns the eval.json object."""
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     try:
@@ -465,9 +502,11 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
         base_runs[name] = load_run(path, dev)
         check_run(base_runs[name], takes, f"--baseline {name}")
     sweep_runs = {k: load_sweep_run(k, path, takes, dev) for k, path in sorted((sweep or {}).items())}
+    steppers = {name: (path, open_model_file(path, fps)) for name, path in (model_files or {}).items()}
 
     reports: dict[str, ModelReport] = {}
     base_reports: dict[str, ModelReport] = {}
+    file_reports: dict[str, ModelReport] = {}
     for i, et in enumerate(takes):
         t = et.take
         log(f"evaluate: take {i + 1}/{len(takes)} {t.name} ({len(t)} frames, {et.condition})")
@@ -477,6 +516,10 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
             if name == "causal":
                 add_take_metrics(STREAMED, reports, et, smooth_as_streamed(j, t.fps), None, norm, dtw_stride,
                                  f"{run.path} + the engine's One Euro smoothing")
+        for name, (path, stepper) in steppers.items():
+            j, lab = predict_model_file(stepper, t)
+            add_take_metrics(name, file_reports, et, j, lab, norm, dtw_stride,
+                             f"{path} ({stepper.info.weights} weights, onnxruntime)")
         for name, run in base_runs.items():
             j, _ = predict(run, t, dev, stacks.get(run.form, stacks["causal"]))
             add_take_metrics(name, base_reports, et, j, None, norm, dtw_stride, f"{run.path} ({run.kind})")
@@ -490,6 +533,8 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
 
     result: dict = {name: rep.summary() for name, rep in reports.items()}
     result["baselines"] = {name: rep.summary() for name, rep in base_reports.items()}
+    if file_reports:
+        result["model_files"] = {name: rep.summary() for name, rep in file_reports.items()}
     if sweep_runs:
         result["latency_sweep"] = latency_sweep(sweep_runs, takes, dev, log)
     result["meta"] = {"data": str(data), "split": split, "sources": list(sources or []),
@@ -564,6 +609,7 @@ def _fmt(v, digits: int = 3) -> str:
 
 def _models(result: dict) -> dict[str, dict]:
     cols = {k: result[k] for k in ("causal", STREAMED, "bidirectional") if k in result}
+    cols.update({f"{k} (model file)": v for k, v in result.get("model_files", {}).items()})
     cols.update({f"{k} (baseline)": v for k, v in result["baselines"].items()})
     return cols
 
@@ -734,6 +780,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="a baseline run (train --model audio_lstm|single_branch); repeatable")
     ap.add_argument("--latency-sweep", nargs="+", default=[], metavar="K=RUN",
                     help="causal stack runs trained with look-ahead K frames")
+    ap.add_argument("--model-file", action="append", default=[], metavar="NAME=FILE.onnx",
+                    help="an exported streaming model file, evaluated as the engine runs it; repeatable")
     ap.add_argument("--split", default="test")
     ap.add_argument("--source", action="append", default=[], metavar="NAME",
                     help="only takes of this source (ytvf, tnua, music21); repeatable")
@@ -766,6 +814,7 @@ def main(argv=None) -> int:
                           sweep=sweep, split=a.split, dtw_stride=a.dtw_stride,
                           pitch_baseline=not a.no_pitch_baseline, device=a.device,
                           sources=tuple(a.source) or None,
+                          model_files=dict(_name_path(s, "--model-file") for s in a.model_file),
                           log=lambda s: print(s, file=sys.stderr))
     except (EvalError, M.MetricError) as e:
         print(f"evaluate: error: {e}", file=sys.stderr)

@@ -1,10 +1,13 @@
 """Export a trained causal run as the engine's streaming model file.
 
-    python -m offline_train.export RUN --out FILE.onnx [--check-frames 600]
+    python -m offline_train.export RUN --out FILE.onnx [--int8] [--check-frames 600]
 
 RUN holds ``bf.pt`` and ``motion.pt`` from :mod:`offline_train.train` (causal
 form, same config). The file is checked after writing: chunked streaming
-through onnxruntime must equal the whole-sequence causal torch model.
+through onnxruntime must equal the whole-sequence causal torch model (within
+:data:`STREAM_TOLERANCE`). ``--int8`` then quantizes the weights
+(:func:`models.export.quantize_int8`) and checks the quantized file the same
+way against the looser :data:`INT8_TOLERANCE`, printing the differences.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.export import StreamingStack, export_onnx, metadata
+from models.export import StreamingStack, export_onnx, metadata, quantize_int8
 from models.features import FeatureConfig
 from models.networks import BowingFingeringNet, MotionNet
 
@@ -25,6 +28,7 @@ from .data import Stats
 from .train import TrainError, load_checkpoint
 
 STREAM_TOLERANCE = 1e-4
+INT8_TOLERANCE = {"joints": 0.02, "posteriors": 0.15}  # m, probability: an int8 file against torch
 
 
 def load_stack(run: Path) -> tuple[StreamingStack, dict]:
@@ -61,8 +65,8 @@ def describe_training_data(run: Path) -> str:
     return json.dumps({"data": data})
 
 
-def stream_check(path: Path, stack: StreamingStack, frames: int, seed: int = 0) -> float:
-    """Max |ONNX chunked − torch whole| over all outputs on random log-mel; raises above tolerance."""
+def stream_diff(path: Path, stack: StreamingStack, frames: int, seed: int = 0) -> dict[str, float]:
+    """Max |ONNX chunked − torch whole| of the joints (m) and of the posteriors, on random log-mel."""
     import onnxruntime as ort
 
     rng = np.random.default_rng(seed)
@@ -81,9 +85,15 @@ def stream_check(path: Path, stack: StreamingStack, frames: int, seed: int = 0) 
         for k in got:
             got[k].append(out[k])
         i += n
-    err = float(np.max(np.abs(np.concatenate(got["joints"], 1) - joints.numpy())))
-    for h in ("bow", "string", "finger", "position"):
-        err = max(err, float(np.max(np.abs(np.concatenate(got[h], 1) - post[h].numpy()))))
+    post_err = max(float(np.max(np.abs(np.concatenate(got[h], 1) - post[h].numpy())))
+                   for h in ("bow", "string", "finger", "position"))
+    return {"joints": float(np.max(np.abs(np.concatenate(got["joints"], 1) - joints.numpy()))),
+            "posteriors": post_err}
+
+
+def stream_check(path: Path, stack: StreamingStack, frames: int, seed: int = 0) -> float:
+    """Max |ONNX chunked − torch whole| over all outputs on random log-mel; raises above tolerance."""
+    err = max(stream_diff(path, stack, frames, seed).values())
     if err > STREAM_TOLERANCE:
         raise TrainError(f"{path}: streaming differs from the causal model by {err:.2e} "
                          f"(> {STREAM_TOLERANCE})")
@@ -96,6 +106,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="output .onnx file")
     ap.add_argument("--fps", type=int, default=None, help="override the frame rate stored with the data")
     ap.add_argument("--check-frames", type=int, default=600)
+    ap.add_argument("--int8", action="store_true",
+                    help="quantize the weights to int8 (smaller, faster step; checked against torch)")
     a = ap.parse_args(argv)
     try:
         stack, cks = load_stack(a.run)
@@ -107,12 +119,26 @@ def main(argv=None) -> int:
         tmp = a.out.with_suffix(".tmp.onnx")
         export_onnx(stack, str(tmp), md)
         err = stream_check(tmp, stack, a.check_frames)
+        q_err = None
+        if a.int8:
+            qtmp = a.out.with_suffix(".int8.tmp.onnx")
+            quantize_int8(str(tmp), str(qtmp))
+            tmp.unlink()
+            q_err = stream_diff(qtmp, stack, a.check_frames)
+            bad = {k: v for k, v in q_err.items() if v > INT8_TOLERANCE[k]}
+            if bad:
+                qtmp.unlink()
+                raise TrainError(f"the int8 model differs from the causal model by {bad} "
+                                 f"(tolerance {INT8_TOLERANCE})")
+            tmp = qtmp
         tmp.replace(a.out)
     except (TrainError, OSError, KeyError) as e:
         print(f"export: error: {e}", file=sys.stderr)
         return 2
     size = a.out.stat().st_size
-    print(f"export: wrote {a.out} ({size / 1e6:.2f} MB), streaming check max |diff| = {err:.1e}")
+    print(f"export: wrote {a.out} ({size / 1e6:.2f} MB), streaming check max |diff| = {err:.1e}"
+          + ("" if q_err is None else f"; int8 weights: max |diff| joints {1000 * q_err['joints']:.1f} mm, "
+             f"posteriors {q_err['posteriors']:.3f}"))
     return 0
 
 

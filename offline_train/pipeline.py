@@ -6,10 +6,13 @@ Runs (all ``rt`` preset, the same steps, every source an equal share of the
 training windows): the causal stack (look-ahead 0, the
 engine's model), the bidirectional reference, the audio-only LSTM and
 single-branch baselines, and causal stacks with look-ahead 1, 2 and 4 for the
-latency/accuracy sweep. Then ``offline_train.evaluate`` on the test split
-(all sources, and YTVF alone) and ``offline_train.export`` of the causal run.
-``--ship DIR`` copies the model file, its evaluation JSON and a Markdown
-summary there (``models/pretrained`` for the shipped default). ``--jobs``
+latency/accuracy sweep. Then ``offline_train.export`` of the causal run, as
+float32 (``default-fp32.onnx``, equal to the torch model) and with int8
+weights (``default.onnx``, the engine's default: 4× smaller, about twice as
+fast a step), and ``offline_train.evaluate`` on the test split (all sources,
+and YTVF alone), both files evaluated beside the runs as the engine streams
+them. ``--ship DIR`` copies the two model files, the evaluation JSON and a
+Markdown summary there (``models/pretrained`` for the shipped default). ``--jobs``
 runs that many trainings at once, each on ``--threads`` torch threads. A run
 whose checkpoints already exist is kept (delete its folder to retrain).
 """
@@ -63,14 +66,19 @@ def train_run(name: str, extra: tuple[str, ...], a) -> float:
     return time.perf_counter() - t0
 
 
+MODEL_FILES = {"default.onnx": ("--int8",), "default-fp32.onnx": ()}  # file → export options
+
+
 def evaluate_cmd(a, out: Path, extra: tuple[str, ...] = (), sweep: bool = True) -> list[str]:
-    """The evaluate command line (with the look-ahead sweep when ``sweep``)."""
+    """The evaluate command line (the exported model files included; the look-ahead sweep when ``sweep``)."""
     r = a.runs
     cmd = _py("offline_train.evaluate", "--data", str(a.data), "--causal", str(r / "causal"),
               "--bidirectional", str(r / "bidirectional"),
               "--baseline", f"audio_lstm={r / 'audio_lstm'}",
               "--baseline", f"single_branch={r / 'single_branch'}",
               "--out", str(out), "--threads", "1", *extra)
+    for name in MODEL_FILES:
+        cmd += ["--model-file", f"{name}={r / name}"]
     if sweep:
         cmd += ["--latency-sweep", f"0={r / 'causal'}", f"1={r / 'la1'}", f"2={r / 'la2'}", f"4={r / 'la4'}"]
     return cmd
@@ -98,6 +106,9 @@ def main(argv=None) -> int:
         times = pool.map(lambda r: train_run(r[0], r[1], a), RUNS)
         secs = dict(zip([n for n, _ in RUNS], times, strict=True))
     train_wall = time.perf_counter() - t0
+    for name, opts in MODEL_FILES.items():
+        subprocess.check_call(_py("offline_train.export", str(a.runs / "causal"), "--out", str(a.runs / name),
+                                  *opts))
     # the issue's figures: the YTVF test pieces, every baseline and the look-ahead sweep, DTW on every
     # 4th frame; beside it, every test piece (TNUA and music21 too) without the pitch baseline (pYIN over
     # 5 h of audio) and the sweep, coarser DTW. Both at once, one thread each.
@@ -114,8 +125,6 @@ def main(argv=None) -> int:
     for name, p in procs.items():
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")
-    onnx_path = a.runs / "default.onnx"
-    subprocess.check_call(_py("offline_train.export", str(a.runs / "causal"), "--out", str(onnx_path)))
     timing = {"train_wall_s": round(train_wall, 1), "jobs": a.jobs, "threads": a.threads, "steps": a.steps,
               "run_s": {k: round(v, 1) for k, v in secs.items()},
               "total_s": round(time.perf_counter() - t0, 1)}
@@ -123,7 +132,8 @@ def main(argv=None) -> int:
     print(f"pipeline: {json.dumps(timing)}", flush=True)
     if a.ship is not None:
         a.ship.mkdir(parents=True, exist_ok=True)
-        shutil.copy(onnx_path, a.ship / "default.onnx")
+        for name in MODEL_FILES:
+            shutil.copy(a.runs / name, a.ship / name)
         shutil.copy(a.runs / "eval-ytvf" / "eval.json", a.ship / "default.eval.json")
         shutil.copy(a.runs / "eval" / "eval.json", a.ship / "default.eval-all.json")
         md = (a.runs / "eval" / "eval.md").read_text()
@@ -136,7 +146,8 @@ def main(argv=None) -> int:
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"
             f"## Every test piece: YTVF, TNUA, music21 (`default.eval-all.json`)\n\n{md}\n")
-        print(f"pipeline: shipped {a.ship}/default.onnx, default.eval.json, default.eval.md", flush=True)
+        print(f"pipeline: shipped {', '.join(MODEL_FILES)}, default.eval.json, default.eval.md to {a.ship}",
+              flush=True)
     return 0
 
 

@@ -361,7 +361,10 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
               threads: int = 1, stream_seconds: float = 20.0, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {"model": str(model), "machine": {"cpus": os.cpu_count()}}
-    log(f"bench: model {model}")
+    from .stepper import Stepper
+
+    res["weights"] = Stepper(model, threads=threads).info.weights
+    log(f"bench: model {model} ({res['weights']} weights)")
     res["step_ms"] = step_cost(model, threads=threads)
     log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "
         f"p99 {res['step_ms']['p99']:.3f} ms")

@@ -177,6 +177,31 @@ def test_evaluate_end_to_end(tiny, runs, tmp_path):
         assert (out / png).stat().st_size > 10_000, png
 
 
+def test_model_files_are_evaluated_as_the_engine_runs_them(tiny, runs, tmp_path):
+    """Exported files (float and int8) of the causal run, streamed through onnxruntime, score as the run."""
+    from offline_train import export as EX
+    from realtime.stepper import Stepper
+
+    fp32, int8 = tmp_path / "fp32.onnx", tmp_path / "int8.onnx"
+    assert EX.main([str(runs / "causal"), "--out", str(fp32), "--check-frames", "60"]) == 0
+    assert EX.main([str(runs / "causal"), "--out", str(int8), "--int8", "--check-frames", "60"]) == 0
+    assert Stepper(fp32).info.weights == "float32" and Stepper(int8).info.weights == "int8"
+    assert int8.stat().st_size < fp32.stat().st_size / 2
+    out = tmp_path / "eval"
+    assert EV.main(["--data", str(tiny), "--causal", str(runs / "causal"), "--no-pitch-baseline",
+                    "--model-file", f"fp32={fp32}", "--model-file", f"int8={int8}",
+                    "--out", str(out), "--device", "cpu"]) == 0
+    res = json.loads((out / "eval.json").read_text())
+    files, causal = res["model_files"], res["causal"]
+    assert files["fp32"]["L1"] == pytest.approx(causal["L1"], rel=1e-4)
+    for h in L.HEADS:
+        assert files["fp32"]["acc_frame"][h] == pytest.approx(causal["acc_frame"][h], abs=0.02)
+    assert files["int8"]["L1"] == pytest.approx(causal["L1"], rel=0.1)
+    assert "int8 weights" in files["int8"]["run"]
+    header = next(line for line in (out / "eval.md").read_text().splitlines() if line.startswith("| metric |"))
+    assert "| fp32 (model file) | int8 (model file) |" in header
+
+
 def test_pitch_baseline_finds_strings_and_alternates_bows(tiny):
     z = np.load(tiny / "test" / "test0.npz")
     lab = EV.pitch_lowest_position(z["audio"], int(z["sr"]), len(z["mel"]), FPS, z["mel"])
