@@ -138,6 +138,7 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     ``port``: send the OSC to this local receiver (default: a :class:`Drain` of
     its own, whose count is returned as ``received_datagrams``).
     """
+    from .engine import prepare_for_realtime
     from .sources import FileSource
 
     drain = Drain() if port is None else None
@@ -154,6 +155,7 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     src = FileSource(DEMO_AUDIO, paced=True, loop=True, duration=None)
     if ready is not None:
         ready()
+    prepare_for_realtime()
     stop = threading.Timer(seconds, eng.stop)
     stop.start()
     try:

@@ -253,8 +253,11 @@ def report(engine, a, source=None, osc=None) -> dict:
 
 def stream(engine, source, status: StatusLine, *, flush: bool, stop_after: float | None = None) -> None:
     """Run the engine over the source in a worker thread; Ctrl-C (or ``stop_after`` s) stops it cleanly."""
+    from .engine import prepare_for_realtime
+
     worker = threading.Thread(target=engine.run, args=(source.chunks(),), kwargs={"flush": flush},
                               name="syncviolin-engine", daemon=True)
+    prepare_for_realtime()
     worker.start()
     deadline = None if stop_after is None else time.perf_counter() + stop_after
     try:

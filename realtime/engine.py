@@ -20,7 +20,9 @@ a runtime error) is counted and reported; the loop goes on.
 
 from __future__ import annotations
 
+import gc
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -36,8 +38,29 @@ from .stats import Histogram, Window
 from .stepper import Stepper
 
 STATUS_PERIOD_S = 1.0
+SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
 STRING, NONE_STRING = L.HEADS.index("string"), len(L.CLASSES["string"]) - 1
+
+
+def prepare_for_realtime(switch_interval_s: float | None = SWITCH_INTERVAL_S) -> None:
+    """Call once everything is loaded, just before a real-time loop starts.
+
+    * ``gc.freeze()`` after a full collection: the ~10⁵ objects alive now
+      (imports, the model session, buffers) leave the garbage collector's
+      reach, so the collections that still run inside the loop walk only what
+      the loop itself made — a full collection of the whole heap takes tens of
+      milliseconds here and every frame waiting behind it is late by as much.
+      Collection stays on: reference cycles made while streaming (an
+      exception's traceback) are still freed on stage runs of hours.
+    * a thread switch interval of ``switch_interval_s`` (default 1 ms instead
+      of 5): the thread handing over audio (the PortAudio callback, the file
+      replay) gets the interpreter sooner while the engine thread computes.
+    """
+    gc.collect()
+    gc.freeze()
+    if switch_interval_s:
+        sys.setswitchinterval(switch_interval_s)
 
 
 @dataclass

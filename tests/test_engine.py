@@ -201,3 +201,30 @@ def test_stats_json_has_the_contract_keys(test_models):
     for key in ("latency_ms", "compute_ms"):
         assert set(st[key]) >= {"p50", "p95", "p99", "max"}
         assert 0 <= st[key]["p50"] <= st[key]["p99"] <= st[key]["max"]
+
+
+def test_prepare_for_realtime_freezes_the_heap_and_keeps_collecting():
+    import gc
+    import sys
+    import weakref
+
+    from realtime.engine import SWITCH_INTERVAL_S, prepare_for_realtime
+
+    old = sys.getswitchinterval()
+    try:
+        prepare_for_realtime()
+        assert gc.get_freeze_count() > 1000 and gc.isenabled()
+        assert sys.getswitchinterval() == pytest.approx(SWITCH_INTERVAL_S)
+
+        class Node:
+            pass
+
+        a, b = Node(), Node()
+        a.other, b.other = b, a  # a cycle made after the freeze is still freed
+        ref = weakref.ref(a)
+        del a, b
+        gc.collect()
+        assert ref() is None
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(old)
