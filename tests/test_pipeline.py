@@ -1,0 +1,49 @@
+"""`python -m offline_train.pipeline` end to end on a tiny dataset: seven runs, two evaluations, two model
+files, shipped (a few optimiser steps each)."""
+
+import json
+
+import numpy as np
+import pytest
+from test_evaluate import make_take
+
+from offline_train import pipeline as PL
+from realtime.stepper import Stepper
+
+
+@pytest.fixture(scope="module")
+def ytvf_tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipedata")
+    rng = np.random.default_rng(1)
+    plan = {"train": [("p1", "s1"), ("p2", "s1"), ("p1", "s1")], "validation": [("p1", "s1")],
+            "test": [("p1", "s1"), ("p3", "s2")]}
+    for split, takes in plan.items():
+        (root / split).mkdir()
+        for i, (perf, sound) in enumerate(takes):
+            np.savez(root / split / f"{split}{i}.npz", **make_take(rng), performer=np.str_(perf),
+                     sound=np.str_(sound), piece=np.str_(f"piece{i}"), source=np.str_("ytvf"))
+    return root
+
+
+def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
+    runs, ship = tmp_path / "runs", tmp_path / "ship"
+    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--val-every", "4",
+                    "--jobs", "2", "--ship", str(ship)]) == 0
+    for name, _ in PL.RUNS:
+        assert (runs / name / "motion.pt").exists(), name
+    assert json.loads((runs / "causal" / "config.json").read_text())["args"]["bow_weight"] == str(PL.BOW_WEIGHT)
+    # the shipped files: an int8 default and its float32 twin, both evaluated as model files
+    assert Stepper(ship / "default.onnx").info.weights == "int8"
+    assert Stepper(ship / "default-fp32.onnx").info.weights == "float32"
+    for f in ("default.eval.json", "default.eval-all.json"):
+        res = json.loads((ship / f).read_text())
+        assert {"causal", "bidirectional", "baselines", "model_files"} <= set(res)
+        assert set(res["model_files"]) == set(PL.MODEL_FILES)
+        assert res["model_files"]["default-fp32.onnx"]["L1"] == pytest.approx(res["causal"]["L1"], rel=1e-4)
+    assert "latency_sweep" in json.loads((ship / "default.eval.json").read_text())
+    md = (ship / "default.eval.md").read_text()
+    assert "--bow-weight 3" in md and "default.onnx (model file)" in md
+    timing = json.loads((runs / "timing.json").read_text())
+    assert timing["steps"] == 4 and set(timing["run_s"]) == {n for n, _ in PL.RUNS}
+    # a second call keeps what is trained
+    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--jobs", "1"]) == 0
