@@ -34,7 +34,9 @@ key             shape, dtype       meaning
 ``performer``   () str             virtual performer id
 ``source``      () str             where the notes came from (ytvf, tnua, music21, …)
 ``violin``      (T, 4, 3) float    optional: scroll, nut, bridge, endpin, metres
-``bow``         (T, 2, 3) float    optional: frog, tip, metres
+``bow``         (T, 2, 3) float    optional: frog, tip, metres (a file with neither, such as a
+                                   stream recorded by ``syncviolin listen``, gets both estimated
+                                   from the joints, as the browser viewer draws them)
 ``name``        () str             optional: piece name (default: the file's stem)
 ==============  =================  ==========================================================
 
@@ -177,6 +179,7 @@ class Clip:
     name: str
     violin: np.ndarray | None  # (T, 4, 3) float32 or None
     bow: np.ndarray | None  # (T, 2, 3) float32 or None
+    instrument_estimated: bool = False  # violin and bow estimated from the joints (the file had neither)
 
     @property
     def n_frames(self) -> int:
@@ -275,6 +278,11 @@ def _validate(z, path: Path) -> Clip:
             opt[key] = _array(z, key, path, (n, len(pts), 3), desc).astype(np.float32)
         else:
             opt[key] = None
+    estimated = opt["violin"] is None and opt["bow"] is None
+    if estimated:  # a streamed pose (syncviolin listen): draw the violin and bow the viewer draws
+        from .violinist.instrument import estimate_from_joints
+
+        opt["violin"], opt["bow"] = estimate_from_joints(joints)
     audio_s, frames_s = len(audio) / sr, n / fps
     if abs(audio_s - frames_s) > AUDIO_TOLERANCE_FRAMES / fps:
         raise PreviewError(f"{path}: audio lasts {audio_s:.3f} s ({len(audio)} samples at {sr} Hz) but the "
@@ -284,7 +292,7 @@ def _validate(z, path: Path) -> Clip:
                 mel=mel.astype(np.float32, copy=False), labels=labels,
                 joints=joints.astype(np.float32, copy=False), parents=parents.astype(np.int64),
                 performer=_scalar(z, "performer", path, str), source=_scalar(z, "source", path, str),
-                name=name, violin=opt["violin"], bow=opt["bow"])
+                name=name, violin=opt["violin"], bow=opt["bow"], instrument_estimated=estimated)
 
 
 # --------------------------------------------------------------------------- frame selection
@@ -532,6 +540,8 @@ class PreviewFigure:
         """Title "name — performer · source"; a long name is shortened with an ellipsis to fit the width."""
         clip = self.clip
         tail = f"  \u2014  performer {clip.performer}  \u00b7  source {clip.source}"
+        if clip.instrument_estimated:
+            tail += "  \u00b7  violin and bow estimated from the joints"
         title = self.fig.suptitle(clip.name + tail, x=PANEL_LEFT_IN / FIG_W_IN, y=1 - 0.12 / FIG_H_IN,
                                   ha="left", va="top", fontsize=14, fontweight="bold")
         self.title = title

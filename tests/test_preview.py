@@ -311,16 +311,27 @@ def test_png_frames_differ_but_axes_stay(clip, tmp_path):
     assert [fig.axes[v].get_xlim() for v in P.VIEWS] == lim_before
 
 
-def test_missing_violin_and_bow_are_captioned(tmp_path):
-    p = _write(tmp_path, drop=("violin", "bow"))
+def test_missing_violin_is_captioned(tmp_path):
+    p = _write(tmp_path, drop=("violin",))
     c = P.load_clip(p)
     fig = P.PreviewFigure(c)
-    assert fig.caption is not None and "no violin or bow points" in fig.caption.get_text()
+    assert not c.instrument_estimated and c.bow is not None
+    assert fig.caption is not None and "no violin points" in fig.caption.get_text()
     assert P.PreviewFigure(P.load_clip(_write(tmp_path, "full.npz"))).caption is None
     img = fig.render(10, (0.0, 1.0))
     for view in P.VIEWS:
         assert _colour_pixels(img, fig.panel_boxes()[view], P.VIOLIN_FILL, tol=3) == 0
         assert _colour_pixels(img, fig.panel_boxes()[view], P.BONE_COLOURS["left_arm"]) > 10
+
+
+def test_a_stream_without_violin_and_bow_gets_them_estimated(tmp_path):
+    """A file with neither (what `syncviolin listen` records) is drawn with the viewer's estimate, and says so."""
+    c = P.load_clip(_write(tmp_path, drop=("violin", "bow")))
+    assert c.instrument_estimated and c.violin.shape == (c.n_frames, 4, 3) and c.bow.shape == (c.n_frames, 2, 3)
+    fig = P.PreviewFigure(c)
+    assert fig.caption is None and "estimated from the joints" in fig.title.get_text()
+    img = fig.render(10, (0.0, 1.0))
+    assert sum(_colour_pixels(img, fig.panel_boxes()[v], P.VIOLIN_FILL, tol=3) for v in P.VIEWS) > 100
 
 
 def test_gif_has_expected_frames(clip, tmp_path):

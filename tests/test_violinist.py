@@ -755,3 +755,21 @@ def test_slerp_frames_is_exact_at_the_ends_and_continuous_through_a_half_turn():
     lin = KK.blend_frames(R0, R1, np.full(T, 0.5))
     lin_steps = Rotation.from_matrix(np.swapaxes(lin[:-1], -1, -2) @ lin[1:]).magnitude()
     assert np.max(lin_steps) > np.deg2rad(30.0)  # what the linear blend does there
+
+
+def test_instrument_estimated_from_the_joints_is_near_the_true_one(motions):
+    """What the viewer (and the preview of a stream) draws without instrument data: close to the truth."""
+    def unit(v):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    def angle_deg(u, v):
+        return np.degrees(np.arccos(np.clip((unit(u) * unit(v)).sum(-1), -1.0, 1.0)))
+
+    for name, m in motions.items():
+        violin, bow = instrument.estimate_from_joints(m.joints)
+        assert violin.shape == m.violin.shape and bow.shape == m.bow.shape
+        assert np.linalg.norm(violin[:, 3] - m.violin[:, 3], axis=-1).mean() < 0.05, name  # endpin
+        assert angle_deg(violin[:, 0] - violin[:, 3], m.violin[:, 0] - m.violin[:, 3]).mean() < 10, name
+        assert np.linalg.norm(bow[:, 0] - m.bow[:, 0], axis=-1).mean() < 0.05, name  # frog
+        bow_err = angle_deg(bow[:, 1] - bow[:, 0], m.bow[:, 1] - m.bow[:, 0])
+        assert np.median(bow_err) < 10 and bow_err.mean() < 15, name  # (4–7° mean on built takes)
