@@ -198,7 +198,8 @@ def test_model_files_are_evaluated_as_the_engine_runs_them(tiny, runs, tmp_path)
         assert files["fp32"]["acc_frame"][h] == pytest.approx(causal["acc_frame"][h], abs=0.02)
     assert files["int8"]["L1"] == pytest.approx(causal["L1"], rel=0.1)
     assert "int8 weights" in files["int8"]["run"]
-    header = next(line for line in (out / "eval.md").read_text().splitlines() if line.startswith("| metric |"))
+    lines = (out / "eval.md").read_text().splitlines()
+    header = next(line for line in lines if line.startswith("| metric |"))
     assert "| fp32 (model file) | int8 (model file) |" in header
 
 

@@ -31,7 +31,8 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
                     "--jobs", "2", "--ship", str(ship)]) == 0
     for name, _ in PL.RUNS:
         assert (runs / name / "motion.pt").exists(), name
-    assert json.loads((runs / "causal" / "config.json").read_text())["args"]["bow_weight"] == str(PL.BOW_WEIGHT)
+    args = json.loads((runs / "causal" / "config.json").read_text())["args"]
+    assert args["bow_weight"] == str(PL.BOW_WEIGHT)
     # the shipped files: an int8 default and its float32 twin, both evaluated as model files
     assert Stepper(ship / "default.onnx").info.weights == "int8"
     assert Stepper(ship / "default-fp32.onnx").info.weights == "float32"

@@ -325,9 +325,10 @@ def test_missing_violin_is_captioned(tmp_path):
 
 
 def test_a_stream_without_violin_and_bow_gets_them_estimated(tmp_path):
-    """A file with neither (what `syncviolin listen` records) is drawn with the viewer's estimate, and says so."""
+    """A file with neither (what `syncviolin listen` records) gets the viewer's estimate, and says so."""
     c = P.load_clip(_write(tmp_path, drop=("violin", "bow")))
-    assert c.instrument_estimated and c.violin.shape == (c.n_frames, 4, 3) and c.bow.shape == (c.n_frames, 2, 3)
+    assert c.instrument_estimated and c.violin.shape == (c.n_frames, 4, 3)
+    assert c.bow.shape == (c.n_frames, 2, 3)
     fig = P.PreviewFigure(c)
     assert fig.caption is None and "estimated from the joints" in fig.title.get_text()
     img = fig.render(10, (0.0, 1.0))
