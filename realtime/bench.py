@@ -17,7 +17,12 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
    ``--max-streams``; a stream keeps real time when it answers and sends
    every frame of its replay and skips none to catch up (its worst p99
    latency is printed beside);
-5. *response latency*: on the demo, whose bowing and notes are known, the
+5. *the machine's floor*: a bare loop that sleeps to each 1/60 s tick and
+   does nothing else, over ``--floor-seconds``: how late it wakes (p50, p95,
+   p99, max, share of ticks more than 5 ms late). No engine can answer a
+   frame sooner than its process is woken; on a shared virtual machine this
+   floor, not the engine, sets the latency tail;
+6. *response latency*: on the demo, whose bowing and notes are known, the
    media-time delay from each true bow change and note onset to the first
    streamed frame that shows it (within 0.5 s; a bow change the stream
    already showed the frame before is counted apart, not as 0 ms), to which
@@ -333,7 +338,31 @@ def response_latency(model: Path) -> dict:
             "window_s": RESPONSE_WINDOW_S, "lookahead_frames": eng.stepper.lookahead}
 
 
-def plot_histogram(lat_ms: np.ndarray, path: Path, title: str) -> bool:
+def wakeup_floor(seconds: float, fps: int = 60) -> tuple[dict, np.ndarray]:
+    """Lateness (ms) of a bare loop woken at every 1/fps tick: what the OS and the machine add to any frame.
+
+    Returns the summary and the per-tick lateness (ms).
+    """
+    h = Histogram()
+    ticks: list[float] = []
+    late5 = n = 0
+    t0 = time.perf_counter()
+    for i in range(1, int(seconds * fps)):
+        due = t0 + i / fps
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        ms = 1000 * (time.perf_counter() - due)
+        h.add(ms)
+        ticks.append(ms)
+        late5 += ms > 5.0
+        n += 1
+    summary = {**h.summary(), "ticks": n, "late_over_5ms": late5 / max(n, 1), "seconds": seconds}
+    return summary, np.array(ticks)
+
+
+def plot_histogram(lat_ms: np.ndarray, path: Path, title: str, floor_ms: np.ndarray | None = None) -> bool:
+    """The replay's per-frame latency; with ``floor_ms``, the bare loop's wake-up lateness beside it."""
     try:
         import matplotlib
 
@@ -343,7 +372,11 @@ def plot_histogram(lat_ms: np.ndarray, path: Path, title: str) -> bool:
         return False
     fig, ax = plt.subplots(figsize=(8, 4))
     top = max(2.0, float(np.percentile(lat_ms, 99.9)) * 1.2)
-    ax.hist(lat_ms, bins=np.linspace(0, top, 80).tolist(), color="#3b6ea5")
+    bins = np.linspace(0, top, 80).tolist()
+    ax.hist(lat_ms, bins=bins, color="#3b6ea5", label="engine: hand-over → sent, per frame")
+    if floor_ms is not None and len(floor_ms):
+        ax.hist(np.clip(floor_ms, 0, top), bins=bins, histtype="step", color="#e07b00", linewidth=1.5,
+                label="machine floor: a bare loop's wake-up lateness, per tick")
     for q, c in ((50, "green"), (99, "red")):
         v = float(np.percentile(lat_ms, q))
         ax.axvline(v, color=c, ls="--", label=f"p{q} {v:.2f} ms")
@@ -360,7 +393,7 @@ def plot_histogram(lat_ms: np.ndarray, path: Path, title: str) -> bool:
 
 
 def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out: Path = Path("out/bench"),
-              threads: int = 1, stream_seconds: float = 20.0, log=print) -> dict:
+              threads: int = 1, stream_seconds: float = 20.0, floor_seconds: float = 30.0, log=print) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {"model": str(model), "machine": {"cpus": os.cpu_count()}}
     from .stepper import Stepper
@@ -379,14 +412,20 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
         f"max {L_['max']:.2f} ms; compute per frame p50 {C_['p50']:.3f} p99 {C_['p99']:.3f} ms; "
         f"{st['frames']} frames, "
         f"{st['dropped']} dropped, {st['received_datagrams']} datagrams received")
-    png = out / "latency_histogram.png"
-    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {st['frames']} frames"):
-        res["histogram_png"] = str(png)
     res["realtime_factor"] = realtime_factor(model, threads=threads)
     log(f"bench: real-time factor on one core {res['realtime_factor']['rtf']:.4f}")
     res["streams"] = concurrent_streams(model, max_streams, stream_seconds, log=log)
     log(f"bench: {res['streams']['max_realtime_streams']} streams in real time at once "
         f"(tried up to {max_streams})")
+    wf, floor_ticks = wakeup_floor(floor_seconds)
+    res["wakeup_floor_ms"] = wf
+    log(f"bench: the machine's floor, a bare loop woken every 1/60 s for {floor_seconds:.0f} s: late by p50 "
+        f"{wf['p50']:.2f} p95 {wf['p95']:.2f} p99 {wf['p99']:.2f} max {wf['max']:.1f} ms; "
+        f"{100 * wf['late_over_5ms']:.1f} % of ticks more than 5 ms late")
+    png = out / "latency_histogram.png"
+    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {st['frames']} frames; "
+                                   f"bare loop, {floor_seconds:.0f} s", floor_ticks):
+        res["histogram_png"] = str(png)
     res["response"] = response_latency(model)
     rb, ro = res["response"]["bow_change"], res["response"]["note_onset"]
     fmt = lambda v: "—" if v is None else f"{v:.0f}"  # noqa: E731

@@ -99,6 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=60.0, help="paced replay length for the latency test")
     p.add_argument("--max-streams", type=int, default=32, help="most concurrent streams to try")
     p.add_argument("--stream-seconds", type=float, default=20.0, help="replay length of each parallel stream")
+    p.add_argument("--floor-seconds", type=float, default=30.0,
+                   help="how long to measure the machine's wake-up floor (a bare loop at 60 Hz)")
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for bench.json and the PNG")
     return ap
 
@@ -376,10 +378,11 @@ def cmd_listen(a) -> int:
 def cmd_bench(a) -> int:
     from .bench import run_bench
 
-    if a.seconds < 1 or a.max_streams < 1 or a.stream_seconds < 1:
-        raise EngineError("--seconds, --stream-seconds (≥ 1) and --max-streams (≥ 1) must be positive")
+    if a.seconds < 1 or a.max_streams < 1 or a.stream_seconds < 1 or a.floor_seconds < 1:
+        raise EngineError("--seconds, --stream-seconds, --floor-seconds (≥ 1) and --max-streams (≥ 1) "
+                          "must be positive")
     run_bench(model_path(a.model), seconds=a.seconds, max_streams=a.max_streams, out=a.out,
-              threads=a.threads, stream_seconds=a.stream_seconds)
+              threads=a.threads, stream_seconds=a.stream_seconds, floor_seconds=a.floor_seconds)
     return 0
 
 

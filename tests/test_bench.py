@@ -8,7 +8,7 @@ from realtime import cli
 def test_bench_short_run(test_models, tmp_path, capsys):
     out = tmp_path / "bench"
     rc = cli.main(["bench", "--model", str(test_models[0]), "--seconds", "2", "--max-streams", "2",
-                   "--stream-seconds", "2", "--out", str(out)])
+                   "--stream-seconds", "2", "--floor-seconds", "1", "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == 0
     res = json.loads((out / "bench.json").read_text())
@@ -18,8 +18,10 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     assert 0 < rep["latency_ms"]["p50"] <= rep["latency_ms"]["p99"] <= rep["latency_ms"]["max"]
     assert 0 < res["realtime_factor"]["rtf"] < 1
     assert res["streams"]["tried"] and res["streams"]["max_realtime_streams"] <= 2
+    wf = res["wakeup_floor_ms"]
+    assert wf["ticks"] >= 50 and 0 <= wf["p50"] <= wf["p99"] <= wf["max"] and 0 <= wf["late_over_5ms"] <= 1
     for ev in ("bow_change", "note_onset"):
         assert res["response"][ev]["events"] > 0
     assert (out / "latency_histogram.png").stat().st_size > 5000
-    for line in ("step cost", "replay latency", "real-time factor", "streams", "response"):
+    for line in ("step cost", "replay latency", "real-time factor", "streams", "floor", "response"):
         assert line in text
