@@ -129,14 +129,17 @@ def test_capture_metronome(jack):
     assert r["median_handover_gap"] == pytest.approx(PERIOD / RATE, rel=0.25)
     period = 24000 * 60 // BPM
     gaps = np.array(r["click_gaps"])
-    assert len(gaps) >= 5 and abs(np.median(gaps) - period) <= 2, gaps
-    assert np.all(gaps <= period + 2), gaps  # lost server periods shorten a gap; nothing is ever added
-    assert np.mean(gaps == period) >= 0.5, gaps
+    assert len(gaps) >= 5 and np.all(gaps <= period + 2), gaps  # nothing is ever added to a gap
+    # a lost server period (an xrun: this machine pauses) shortens a gap by whole periods, nothing else
+    per = PERIOD * 24000 // RATE
+    lost = period - gaps
+    assert np.all(np.abs(lost - per * np.round(lost / per)) <= 2), gaps
+    assert np.any(np.abs(gaps - period) <= 2), gaps
     # model-rate samples per second of wall clock keep up with the frames the server delivered
     assert r["rate_out"] == pytest.approx(r["rate_in"] * 24000 / RATE, rel=0.01)
     assert 0.5 * 24000 < r["rate_out"] < 1.03 * 24000
     if r["device_overflows"] == 0:
-        assert r["rate_out"] == pytest.approx(24000, rel=0.01) and np.all(gaps == period)
+        assert r["rate_out"] == pytest.approx(24000, rel=0.01) and np.all(gaps == period), r
     assert r["click_hz"] == pytest.approx(CLICK_HZ, abs=30)
     assert r["peak"] == pytest.approx(0.5, abs=0.05)
     assert r["ring_overflows"] == 0
