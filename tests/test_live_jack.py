@@ -52,11 +52,15 @@ def _tool(name: str) -> str:
 
 
 def _ports(env: dict[str, str]) -> list[str]:
-    out = subprocess.run([_tool("jack_lsp")], env=env, capture_output=True, text=True, timeout=5)
+    """The server's ports; none while ``jack_lsp`` cannot get an answer (this machine pauses: try again)."""
+    try:
+        out = subprocess.run([_tool("jack_lsp")], env=env, capture_output=True, text=True, timeout=5)
+    except subprocess.TimeoutExpired:
+        return []
     return out.stdout.split("\n")
 
 
-def _wait_port(env: dict[str, str], port: str, timeout: float = 5.0) -> None:
+def _wait_port(env: dict[str, str], port: str, timeout: float = 20.0) -> None:
     t_end = time.monotonic() + timeout
     while port not in _ports(env):
         if time.monotonic() > t_end:
@@ -74,7 +78,7 @@ def _start_jack(tmp_path: Path) -> Jack:
         env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
     )
     try:
-        _wait_port(env, "system:capture_1", timeout=10.0)
+        _wait_port(env, "system:capture_1", timeout=20.0)
     except TimeoutError:
         proc.kill()
         proc.wait()

@@ -339,7 +339,8 @@ class DevTools:
     """A headless Chromium and one page, driven over the DevTools protocol (a minimal websocket client)."""
 
     def __init__(self, width: int = 1000, height: int = 700) -> None:
-        self.profile = tempfile.TemporaryDirectory(prefix="syncviolin-chromium-")
+        # Chromium's helper processes may still write to the profile for a moment after the browser exits
+        self.profile = tempfile.TemporaryDirectory(prefix="syncviolin-chromium-", ignore_cleanup_errors=True)
         self.proc = subprocess.Popen(
             [find_chromium(), "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
              "--no-default-browser-check", "--disable-extensions", "--hide-scrollbars",
@@ -447,6 +448,11 @@ class DevTools:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(5)
+        for _ in range(20):  # until Chromium's helpers have let go of the profile too
+            shutil.rmtree(self.profile.name, ignore_errors=True)
+            if not os.path.exists(self.profile.name):
+                break
+            time.sleep(0.1)
         self.profile.cleanup()
 
 
