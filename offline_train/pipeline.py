@@ -121,7 +121,8 @@ def main(argv=None) -> int:
     for name, cmd in cmds.items():
         log = a.runs / f"{name}.log"
         print(f"pipeline: evaluate → {a.runs / name} (log {log})", flush=True)
-        procs[name] = subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+        with open(log, "w") as f:  # the child keeps its own copy of the handle
+            procs[name] = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
     for name, p in procs.items():
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")

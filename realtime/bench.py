@@ -117,13 +117,13 @@ def _osc_sink(port: int):
     return out, OscSink(out)
 
 
-def step_cost(model: Path, frames: int = 3000, threads: int = 1) -> dict:
+def step_cost(model: Path, frames: int = 3000, threads: int = 1, stepper=None) -> dict:
     from models.features import logmel
 
     from .capture import model_rate_audio
     from .stepper import Stepper
 
-    st = Stepper(model, threads=threads)
+    st = stepper if stepper is not None else Stepper(model, threads=threads)
     mel = logmel(model_rate_audio(DEMO_AUDIO).astype(np.float64), st.info.features)
     mel = np.concatenate([mel] * (frames // len(mel) + 1))[:frames]
     h = Histogram()
@@ -343,22 +343,20 @@ def wakeup_floor(seconds: float, fps: int = 60) -> tuple[dict, np.ndarray]:
 
     Returns the summary and the per-tick lateness (ms).
     """
-    h = Histogram()
-    ticks: list[float] = []
-    late5 = n = 0
+    late: list[float] = []
     t0 = time.perf_counter()
     for i in range(1, int(seconds * fps)):
         due = t0 + i / fps
         wait = due - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
-        ms = 1000 * (time.perf_counter() - due)
-        h.add(ms)
-        ticks.append(ms)
-        late5 += ms > 5.0
-        n += 1
-    summary = {**h.summary(), "ticks": n, "late_over_5ms": late5 / max(n, 1), "seconds": seconds}
-    return summary, np.array(ticks)
+        late.append(1000 * (time.perf_counter() - due))
+    ms = np.array(late)
+    h = Histogram()
+    h.add_many(ms)
+    summary = {**h.summary(), "ticks": len(ms), "late_over_5ms": float(np.mean(ms > 5.0)) if len(ms) else 0.0,
+               "seconds": seconds}
+    return summary, ms
 
 
 def plot_histogram(lat_ms: np.ndarray, path: Path, title: str, floor_ms: np.ndarray | None = None) -> bool:
@@ -398,9 +396,10 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     res: dict = {"model": str(model), "machine": {"cpus": os.cpu_count()}}
     from .stepper import Stepper
 
-    res["weights"] = Stepper(model, threads=threads).info.weights
+    stepper = Stepper(model, threads=threads)
+    res["weights"] = stepper.info.weights
     log(f"bench: model {model} ({res['weights']} weights)")
-    res["step_ms"] = step_cost(model, threads=threads)
+    res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
     log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "
         f"p99 {res['step_ms']['p99']:.3f} ms")
     log(f"bench: paced replay for {seconds:.0f} s …")

@@ -131,4 +131,4 @@ class Stepper:
         joints = res[n_heads][0]
         if joints.shape[1:] != (S.N_JOINTS, 3):
             raise EngineError(f"{self.path}: joints output has shape {joints.shape}, expected (n, 75, 3)")
-        return StepOutput({h: r[0] for h, r in zip(L.HEADS, res, strict=False)}, joints)
+        return StepOutput({h: r[0] for h, r in zip(L.HEADS, res[:n_heads], strict=True)}, joints)
