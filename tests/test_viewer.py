@@ -178,6 +178,10 @@ def test_a_stalled_or_gone_browser_never_blocks_publish(viewer):
     stalled.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
     conn, resp = open_events(viewer)
     read_event(resp)
+    t_end = time.monotonic() + 10
+    while viewer.clients < 2 and time.monotonic() < t_end:  # both handlers are in their event loops
+        time.sleep(0.01)
+    assert viewer.clients == 2
     resp.close()
     conn.close()  # gone
     big = np.random.default_rng(0).uniform(-1, 1, (S.N_JOINTS, 3))
@@ -186,7 +190,7 @@ def test_a_stalled_or_gone_browser_never_blocks_publish(viewer):
         viewer.publish(frame_msg(i, big))
     per_publish_ms = 1000 * (time.perf_counter() - t0) / 3000
     assert per_publish_ms < 0.5, f"publish took {per_publish_ms:.3f} ms"
-    t_end = time.monotonic() + 3
+    t_end = time.monotonic() + 10
     while viewer.clients > 1 and time.monotonic() < t_end:  # the gone browser's thread ends at its next send
         viewer.publish(frame_msg(0))
         time.sleep(0.01)

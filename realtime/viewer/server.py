@@ -290,6 +290,7 @@ class _Handler(BaseHTTPRequestHandler):
         period = 1.0 / MAX_RATE_HZ
         sent_version = -1
         viewer.count_client(+1)
+        error = False
         try:
             self.wfile.write(b"retry: 1000\n\n")
             self.wfile.flush()
@@ -314,6 +315,6 @@ class _Handler(BaseHTTPRequestHandler):
                     self.wfile.flush()
                     last_write = now
         except OSError:  # the browser went away or stopped reading
-            viewer.count_client(0, error=True)
+            error = True
         finally:
-            viewer.count_client(-1)
+            viewer.count_client(-1, error=error)  # one step, so a reader never sees the leave without its error
