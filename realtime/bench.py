@@ -182,15 +182,17 @@ def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
     """Unpaced engine over the demo ``repeats`` times, pinned to one CPU: wall / audio time."""
     from .sources import FileSource
 
+    drain = Drain()  # started before pinning: the receiver is another program, on another core
     pinned = False
     if hasattr(os, "sched_setaffinity"):
         try:
             old = os.sched_getaffinity(0)
             os.sched_setaffinity(0, {min(old)})
             pinned = True
+            if len(old) > 1:
+                os.sched_setaffinity(drain.proc.pid, old - {min(old)})
         except OSError:
             old = None
-    drain = Drain()
     out, sink = _osc_sink(drain.port)
     eng = _engine(model, [sink], threads=threads, max_lag_s=None)
     audio_s, wall = 0.0, 0.0

@@ -6,6 +6,13 @@ the engine's feature settings, skeleton and label layout (a mismatch is an
 and owns the recurrent and convolution-context states: each :meth:`Stepper.step`
 feeds the new log-mel frames with the states of the previous call and keeps
 the new ones. :meth:`Stepper.reset` starts a new stream (zero states).
+
+A one-frame call (the live case) runs through onnxruntime's I/O binding:
+the mel frame, the outputs and two sets of state buffers are bound once, and
+each call reads one set and writes the other (then they swap), so a step
+allocates nothing and skips the per-call feed checks. Calls of several frames
+take the plain ``run`` path with the same states; the two give the same
+numbers.
 """
 
 from __future__ import annotations
@@ -78,7 +85,33 @@ class Stepper:
             raise EngineError(str(e)) from e
         self._check_graph()
         self._out_names = list(L.HEADS) + ["joints"] + [OUT_STATE + n[len(IN_STATE):] for n in self._states]
+        self._bind_one_frame()
         self.reset()
+
+    def _bind_one_frame(self) -> None:
+        """Buffers and two I/O bindings for one-frame steps: binding ``a`` reads state set ``a`` and
+        writes set ``1 - a``; the mel frame and the head/joint outputs are shared."""
+        m = self.info.features.n_mels
+        self._mel1 = np.zeros((1, 1, m), np.float32)
+        self._sets = [{n: np.zeros(shape, np.float32) for n, shape in self._states.items()} for _ in range(2)]
+        self._out1 = {h: np.zeros((1, 1, L.N_CLASSES[h]), np.float32) for h in L.HEADS}
+        self._out1["joints"] = np.zeros((1, 1, S.N_JOINTS, 3), np.float32)
+
+        def bind(io, name: str, arr: np.ndarray, output: bool) -> None:
+            (io.bind_output if output else io.bind_input)(name, "cpu", 0, np.float32, list(arr.shape),
+                                                           arr.ctypes.data)
+
+        self._bindings = []
+        for a in range(2):
+            io = self.session.io_binding()
+            bind(io, "mel", self._mel1, False)
+            for n in self._states:
+                bind(io, n, self._sets[a][n], False)
+                bind(io, OUT_STATE + n[len(IN_STATE):], self._sets[1 - a][n], True)
+            for name, arr in self._out1.items():
+                bind(io, name, arr, True)
+            self._bindings.append(io)
+        self._cur = 0  # the state set the next step reads
 
     # ------------------------------------------------------------ contract
     def _check_graph(self) -> None:
@@ -88,6 +121,13 @@ class Stepper:
         if "mel" not in ins or not want_out <= outs:
             raise EngineError(f"{self.path}: inputs {sorted(ins)}, outputs {sorted(outs)}; expected input "
                               f"'mel' and outputs {sorted(want_out)} (DESIGN.md §7)")
+        out_shapes = {o.name: o.shape for o in self.session.get_outputs()}
+        want_shape = {h: [L.N_CLASSES[h]] for h in L.HEADS} | {"joints": [S.N_JOINTS, 3]}
+        for name, tail in want_shape.items():
+            shape = out_shapes[name]  # symbolic where onnxruntime could not infer a size: checked per call
+            if len(shape) != 2 + len(tail) or any(isinstance(d, int) and d != t for d, t in zip(shape[2:], tail)):
+                raise EngineError(f"{self.path}: output {name} has shape {shape}, expected [1, n, "
+                                  f"{', '.join(map(str, tail))}] (DESIGN.md §4, §7)")
         mel_shape = ins["mel"].shape
         if len(mel_shape) != 3 or mel_shape[2] != self.info.features.n_mels:
             raise EngineError(f"{self.path}: input mel has shape {mel_shape}, expected [1, n, "
@@ -115,20 +155,41 @@ class Stepper:
 
     def reset(self) -> None:
         """Zero every state: the next step starts a new stream."""
-        self.state = {n: np.zeros(s, np.float32) for n, s in self._states.items()}
+        for arr in self._sets[self._cur].values():
+            arr.fill(0.0)
         self.frames_in = 0
+
+    @property
+    def state(self) -> dict[str, np.ndarray]:
+        """The states the next step reads, by input name (the stepper's own buffers: do not keep them)."""
+        return self._sets[self._cur]
 
     def step(self, mel: np.ndarray) -> StepOutput:
         """Feed (n, n_mels) raw log-mel frames (n ≥ 1) → the n frames' outputs; the states move on."""
         x = np.asarray(mel, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.info.features.n_mels or not len(x):
             raise ValueError(f"expected mel frames (n >= 1, {self.info.features.n_mels}), got {x.shape}")
-        feed = {"mel": x[None], **self.state}
-        res = self.session.run(self._out_names, feed)  # heads, joints, then the states in input order
-        n_heads = len(L.HEADS)
-        self.state = dict(zip(self.state, res[n_heads + 1:], strict=True))
+        cur, nxt = self._sets[self._cur], self._sets[1 - self._cur]
+        if len(x) == 1:
+            self._mel1[0] = x
+            try:
+                self.session.run_with_iobinding(self._bindings[self._cur])
+            except Exception as e:  # a graph whose output sizes were not known at load
+                raise EngineError(f"{self.path}: one-frame step failed ({type(e).__name__}: "
+                                  f"{str(e).splitlines()[0][:200]}); expected outputs [1, n, C] per head "
+                                  "and joints [1, n, 75, 3] (DESIGN.md §7)") from e
+            o = self._out1
+            joints = o["joints"][0].copy()
+            posteriors = {h: o[h][0].copy() for h in L.HEADS}
+        else:
+            res = self.session.run(self._out_names, {"mel": x[None], **cur})  # heads, joints, states
+            n_heads = len(L.HEADS)
+            for arr, new in zip(nxt.values(), res[n_heads + 1:], strict=True):
+                arr[...] = new
+            joints = res[n_heads][0]
+            posteriors = {h: r[0] for h, r in zip(L.HEADS, res[:n_heads], strict=True)}
+            if joints.shape[1:] != (S.N_JOINTS, 3):
+                raise EngineError(f"{self.path}: joints output has shape {joints.shape}, expected (n, 75, 3)")
+        self._cur = 1 - self._cur
         self.frames_in += len(x)
-        joints = res[n_heads][0]
-        if joints.shape[1:] != (S.N_JOINTS, 3):
-            raise EngineError(f"{self.path}: joints output has shape {joints.shape}, expected (n, 75, 3)")
-        return StepOutput({h: r[0] for h, r in zip(L.HEADS, res[:n_heads], strict=True)}, joints)
+        return StepOutput(posteriors, joints)

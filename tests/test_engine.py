@@ -74,6 +74,12 @@ def test_stepper_carries_state_across_calls(test_models):
         i += n
     assert np.max(np.abs(np.concatenate(parts) - whole.joints)) <= 1e-4
     st.reset()
+    ones = [st.step(mel[j : j + 1]) for j in range(len(mel))]  # the bound one-frame path throughout
+    np.testing.assert_allclose(np.concatenate([o.joints for o in ones]), whole.joints, atol=1e-4)
+    for h in L.HEADS:  # each call's answers are its own, not views of buffers the next call overwrites
+        np.testing.assert_allclose(np.concatenate([o.posteriors[h] for o in ones]), whole.posteriors[h],
+                                   atol=1e-4)
+    st.reset()
     cold = np.concatenate([(st.reset(), st.step(mel[j : j + 4]).joints)[1] for j in range(0, len(mel), 4)])
     assert np.max(np.abs(cold - whole.joints)) > 1e-3  # resetting every call loses the context
     assert whole.codes().shape == (len(mel), 4) and whole.codes().dtype == np.int8
@@ -121,6 +127,19 @@ def test_stepper_refuses_a_mismatched_model(test_models, tmp_path):
     other = export_test_model(tmp_path / "f.onnx", feat=FeatureConfig(fmax=8000.0))
     with pytest.raises(EngineError, match="feature settings differ"):
         Stepper(other)
+    # a graph whose joints are not (75, 3): refused at load, not at the first step
+    m = onnx.load(str(src))
+    for node in m.graph.node:
+        node.output[:] = ["joints_all" if o == "joints" else o for o in node.output]
+    consts = [onnx.helper.make_tensor(n, onnx.TensorProto.INT64, [1], [v]) for n, v in
+              (("g_start", 0), ("g_end", 74), ("g_axis", 2))]
+    m.graph.initializer.extend(consts)
+    m.graph.node.append(onnx.helper.make_node("Slice", ["joints_all", "g_start", "g_end", "g_axis"], ["joints"]))
+    out = next(o for o in m.graph.output if o.name == "joints")
+    out.type.tensor_type.shape.dim[2].dim_value = 74
+    onnx.save(m, str(tmp_path / "g.onnx"))
+    with pytest.raises(EngineError, match=r"output joints has shape .* expected \[1, n, 75, 3\]"):
+        Stepper(tmp_path / "g.onnx")
 
 
 # ---------------------------------------------------------------- engine
