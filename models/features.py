@@ -93,22 +93,34 @@ def n_frames_for(n_samples: int, cfg: FeatureConfig) -> int:
 
 
 @lru_cache(maxsize=8)
-def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """The periodic Hann window and the mel filterbank as its nonzero weights.
+
+    The filterbank (n_mels, n_fft//2 + 1) is ~98 % zeros; kept sparse, a frame's
+    mel energies cost a 1 000-element gather and segment sums instead of a
+    0.5 MB matrix product (which also evicted the model's weights from the
+    cache on every frame). Returns the window and (bins, weights, bands,
+    starts): the nonzero entries in band order, the bands that have any, and
+    where each of those begins.
+    """
     import librosa  # deferred: the import costs ~1 s and only this needs it
 
     window = np.hanning(cfg.n_fft + 1)[:-1]  # periodic Hann, as librosa/scipy 'hann'
     fb = librosa.filters.mel(
         sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels, fmin=cfg.fmin, fmax=cfg.fmax
     ).astype(np.float64)
-    return window, fb
+    rows, bins = np.nonzero(fb)  # row-major: sorted by band
+    bands = np.unique(rows)  # an empty band (possible for narrow low bands) stays at 0 energy
+    return window, (bins, fb[rows, bins], bands, np.searchsorted(rows, bands))
 
 
 def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel."""
-    window, fb = _analysis(cfg)
+    window, (bins, weights, bands, starts) = _analysis(cfg)
     spec = np.fft.rfft(windows * window, axis=-1)
     power = spec.real**2 + spec.imag**2  # (F, n_fft//2 + 1)
-    mel = power @ fb.T  # (F, n_mels)
+    mel = np.zeros((len(power), cfg.n_mels))
+    mel[:, bands] = np.add.reduceat(power[:, bins] * weights, starts, axis=1)  # (F, n_mels)
     return np.log(mel + cfg.log_floor).astype(np.float32)
 
 

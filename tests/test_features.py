@@ -95,3 +95,21 @@ def test_bad_settings_are_refused():
 def test_config_round_trip():
     cfg = FeatureConfig(fps=30)
     assert FeatureConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("cfg", [FeatureConfig(), FeatureConfig(n_mels=256, fmin=0.0, fmax=4000.0)],
+                         ids=["contract", "with-empty-bands"])
+def test_log_mel_equals_librosa_filterbank_power(violin_like, cfg):
+    """The sparse filterbank gives what librosa's dense mel spectrogram gives, empty bands included."""
+    import librosa
+
+    x = violin_like.astype(np.float64)
+    ours = logmel(x, cfg)
+    fb = librosa.filters.mel(sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels, fmin=cfg.fmin,
+                             fmax=cfg.fmax)
+    padded = np.concatenate([np.zeros(cfg.n_fft - cfg.hop), x])  # causal framing: zeros before the start
+    power = librosa.stft(padded, n_fft=cfg.n_fft, hop_length=cfg.hop, window="hann", center=False) ** 2
+    ref = np.log(fb.astype(np.float64) @ np.abs(power) + cfg.log_floor).T[: len(ours)]
+    assert (fb.sum(axis=1) == 0).any() == (cfg.n_mels == 256)  # the second case has empty bands
+    assert ours.shape == ref.shape
+    np.testing.assert_allclose(ours, ref, atol=1e-4)
