@@ -57,8 +57,8 @@ def _positive(name: str, value: float) -> float:
 
 def _alpha(cutoff: np.ndarray | float, dt: float) -> np.ndarray | float:
     """Smoothing factor of a first-order low-pass with ``cutoff`` Hz at a sample interval ``dt`` s."""
-    tau = 1.0 / (2.0 * np.pi * cutoff)
-    return 1.0 / (1.0 + tau / dt)
+    r = (2.0 * np.pi * dt) * cutoff  # = dt / tau; alpha = 1 / (1 + tau / dt)
+    return r / (r + 1.0)
 
 
 class OneEuro:

@@ -44,11 +44,17 @@ class StepOutput:
 
     def codes(self) -> np.ndarray:
         """(n, 4) int8 class codes (argmax per head, DESIGN.md §4)."""
-        return np.stack([self.posteriors[h].argmax(-1) for h in L.HEADS], -1).astype(np.int8)
+        out = np.empty((len(self), len(L.HEADS)), np.int8)
+        for j, h in enumerate(L.HEADS):
+            out[:, j] = self.posteriors[h].argmax(-1)
+        return out
 
     def confidence(self) -> np.ndarray:
         """(n, 4) float32: each head's top posterior."""
-        return np.stack([self.posteriors[h].max(-1) for h in L.HEADS], -1).astype(np.float32)
+        out = np.empty((len(self), len(L.HEADS)), np.float32)
+        for j, h in enumerate(L.HEADS):
+            out[:, j] = self.posteriors[h].max(-1)
+        return out
 
 
 class Stepper:
