@@ -178,8 +178,13 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     return st, np.array(lat)
 
 
-def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
-    """Unpaced engine over the demo ``repeats`` times, pinned to one CPU: wall / audio time."""
+def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
+    """Unpaced engine over the demo ``repeats`` times, pinned to one CPU: wall / audio time per pass.
+
+    ``rtf`` is the median pass (a pass is ~2 s here, so one pause of the
+    virtual machine moves a single pass, not the figure); every pass is kept
+    in ``passes``.
+    """
     from .sources import FileSource
 
     drain = Drain()  # started before pinning: the receiver is another program, on another core
@@ -195,6 +200,7 @@ def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
             old = None
     out, sink = _osc_sink(drain.port)
     eng = _engine(model, [sink], threads=threads, max_lag_s=None)
+    passes: list[float] = []
     audio_s, wall = 0.0, 0.0
     try:
         for _ in range(repeats):
@@ -202,15 +208,19 @@ def realtime_factor(model: Path, repeats: int = 3, threads: int = 1) -> dict:
             src = FileSource(DEMO_AUDIO, paced=False)
             t0 = time.perf_counter()
             eng.run(src.chunks(), flush=True)
-            wall += time.perf_counter() - t0
-            audio_s += eng.stats.frames / eng.fps
+            took = time.perf_counter() - t0
+            audio = eng.stats.frames / eng.fps
+            passes.append(took / audio)
+            wall += took
+            audio_s += audio
             src.close()
     finally:
         out.close()
         drain.close()
         if pinned and old:
             os.sched_setaffinity(0, old)
-    return {"rtf": wall / audio_s, "audio_s": audio_s, "wall_s": wall, "pinned_to_one_cpu": pinned}
+    return {"rtf": float(np.median(passes)), "passes": passes, "audio_s": audio_s, "wall_s": wall,
+            "pinned_to_one_cpu": pinned}
 
 
 def _stream_worker(model: str, seconds: float, result: str, go: str, port: int) -> None:
@@ -392,8 +402,17 @@ def plot_histogram(lat_ms: np.ndarray, path: Path, title: str, floor_ms: np.ndar
     return True
 
 
+PARTS = ("step", "replay", "rtf", "streams", "floor", "response")  # run_bench's measurements, in order
+
+
 def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out: Path = Path("out/bench"),
-              threads: int = 1, stream_seconds: float = 20.0, floor_seconds: float = 30.0, log=print) -> dict:
+              threads: int = 1, stream_seconds: float = 20.0, floor_seconds: float = 30.0, log=print,
+              only: set[str] | None = None) -> dict:
+    """Every measurement of :data:`PARTS` (or those in ``only``); prints them, writes bench.json (and the
+    histogram when the replay ran)."""
+    todo = set(PARTS) if only is None else set(only)
+    if todo - set(PARTS):
+        raise ValueError(f"unknown bench parts {sorted(todo - set(PARTS))}; expected some of {PARTS}")
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {"model": str(model), "machine": {"cpus": os.cpu_count()}}
     from .stepper import Stepper
@@ -401,39 +420,49 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     stepper = Stepper(model, threads=threads)
     res["weights"] = stepper.info.weights
     log(f"bench: model {model} ({res['weights']} weights)")
-    res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
-    log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "
-        f"p99 {res['step_ms']['p99']:.3f} ms")
-    log(f"bench: paced replay for {seconds:.0f} s …")
-    st, lat = paced_replay(model, seconds, threads)
-    res["replay"] = st
-    L_ = st["latency_ms"]
-    C_ = st["compute_ms"]
-    log(f"bench: replay latency p50 {L_['p50']:.2f} p95 {L_['p95']:.2f} p99 {L_['p99']:.2f} "
-        f"max {L_['max']:.2f} ms; compute per frame p50 {C_['p50']:.3f} p99 {C_['p99']:.3f} ms; "
-        f"{st['frames']} frames, "
-        f"{st['dropped']} dropped, {st['received_datagrams']} datagrams received")
-    res["realtime_factor"] = realtime_factor(model, threads=threads)
-    log(f"bench: real-time factor on one core {res['realtime_factor']['rtf']:.4f}")
-    res["streams"] = concurrent_streams(model, max_streams, stream_seconds, log=log)
-    log(f"bench: {res['streams']['max_realtime_streams']} streams in real time at once "
-        f"(tried up to {max_streams})")
-    wf, floor_ticks = wakeup_floor(floor_seconds)
-    res["wakeup_floor_ms"] = wf
-    log(f"bench: the machine's floor, a bare loop woken every 1/60 s for {floor_seconds:.0f} s: late by p50 "
-        f"{wf['p50']:.2f} p95 {wf['p95']:.2f} p99 {wf['p99']:.2f} max {wf['max']:.1f} ms; "
-        f"{100 * wf['late_over_5ms']:.1f} % of ticks more than 5 ms late")
+    if "step" in todo:
+        res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
+        log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "
+            f"p99 {res['step_ms']['p99']:.3f} ms")
+    lat = np.zeros(0)
+    if "replay" in todo:
+        log(f"bench: paced replay for {seconds:.0f} s …")
+        st, lat = paced_replay(model, seconds, threads)
+        res["replay"] = st
+        L_ = st["latency_ms"]
+        C_ = st["compute_ms"]
+        log(f"bench: replay latency p50 {L_['p50']:.2f} p95 {L_['p95']:.2f} p99 {L_['p99']:.2f} "
+            f"max {L_['max']:.2f} ms; compute per frame p50 {C_['p50']:.3f} p99 {C_['p99']:.3f} ms; "
+            f"{st['frames']} frames, "
+            f"{st['dropped']} dropped, {st['received_datagrams']} datagrams received")
+    if "rtf" in todo:
+        rf = res["realtime_factor"] = realtime_factor(model, threads=threads)
+        log(f"bench: real-time factor on one core {rf['rtf']:.4f} (median of {len(rf['passes'])} passes over "
+            f"the demo: {' '.join(f'{v:.4f}' for v in rf['passes'])})")
+    if "streams" in todo:
+        res["streams"] = concurrent_streams(model, max_streams, stream_seconds, log=log)
+        log(f"bench: {res['streams']['max_realtime_streams']} streams in real time at once "
+            f"(tried up to {max_streams})")
+    floor_ticks = None
+    if "floor" in todo:
+        wf, floor_ticks = wakeup_floor(floor_seconds)
+        res["wakeup_floor_ms"] = wf
+        log(f"bench: the machine's floor, a bare loop woken every 1/60 s for {floor_seconds:.0f} s: late by p50 "
+            f"{wf['p50']:.2f} p95 {wf['p95']:.2f} p99 {wf['p99']:.2f} max {wf['max']:.1f} ms; "
+            f"{100 * wf['late_over_5ms']:.1f} % of ticks more than 5 ms late")
     png = out / "latency_histogram.png"
-    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {st['frames']} frames; "
-                                   f"bare loop, {floor_seconds:.0f} s", floor_ticks):
+    floor_title = f"; bare loop, {floor_seconds:.0f} s" if floor_ticks is not None else ""
+    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {res['replay']['frames']} frames"
+                                   f"{floor_title}", floor_ticks):
         res["histogram_png"] = str(png)
-    res["response"] = response_latency(model)
-    rb, ro = res["response"]["bow_change"], res["response"]["note_onset"]
-    fmt = lambda v: "—" if v is None else f"{v:.0f}"  # noqa: E731
-    log(f"bench: response to a bow change: median {fmt(rb['median_ms'])} ms media time "
-        f"({rb['detected']}/{rb['events']} seen within {RESPONSE_WINDOW_S} s, "
-        f"{rb['shown_before']} shown before they came); to a note onset: "
-        f"median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']})")
+    if "response" in todo:
+        res["response"] = response_latency(model)
+        rb, ro = res["response"]["bow_change"], res["response"]["note_onset"]
+        fmt = lambda v: "—" if v is None else f"{v:.0f}"  # noqa: E731
+        log(f"bench: response to a bow change: median {fmt(rb['median_ms'])} ms media time "
+            f"({rb['detected']}/{rb['events']} seen within {RESPONSE_WINDOW_S} s, "
+            f"{rb['shown_before']} shown before they came); to a note onset: "
+            f"median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']})")
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     log(f"bench: {out / 'bench.json'}" + (f", {png}" if "histogram_png" in res else ""))
     return res

@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--floor-seconds", type=float, default=30.0,
                    help="how long to measure the machine's wake-up floor (a bare loop at 60 Hz)")
     p.add_argument("--out", type=Path, default=Path("out/bench"), help="folder for bench.json and the PNG")
+    p.add_argument("--only", default=None, metavar="PART,…",
+                   help="run only these measurements: step, replay, rtf, streams, floor, response "
+                        "(comma-separated; default: all)")
     return ap
 
 
@@ -381,8 +384,15 @@ def cmd_bench(a) -> int:
     if a.seconds < 1 or a.max_streams < 1 or a.stream_seconds < 1 or a.floor_seconds < 1:
         raise EngineError("--seconds, --stream-seconds, --floor-seconds (≥ 1) and --max-streams (≥ 1) "
                           "must be positive")
+    only = None
+    if a.only is not None:
+        from .bench import PARTS
+
+        only = {p.strip() for p in a.only.split(",") if p.strip()}
+        if not only or only - set(PARTS):
+            raise EngineError(f"--only {a.only!r}: expected a comma-separated list of {', '.join(PARTS)}")
     run_bench(model_path(a.model), seconds=a.seconds, max_streams=a.max_streams, out=a.out,
-              threads=a.threads, stream_seconds=a.stream_seconds, floor_seconds=a.floor_seconds)
+              threads=a.threads, stream_seconds=a.stream_seconds, floor_seconds=a.floor_seconds, only=only)
     return 0
 
 
