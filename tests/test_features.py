@@ -97,6 +97,7 @@ def test_config_round_trip():
     assert FeatureConfig.from_dict(cfg.to_dict()) == cfg
 
 
+@pytest.mark.filterwarnings("ignore:Empty filters detected")  # librosa's, for the second case: intended
 @pytest.mark.parametrize("cfg", [FeatureConfig(), FeatureConfig(n_mels=256, fmin=0.0, fmax=4000.0)],
                          ids=["contract", "with-empty-bands"])
 def test_log_mel_equals_librosa_filterbank_power(violin_like, cfg):
