@@ -98,8 +98,9 @@ def analyse(takes: list, posts: list[np.ndarray], lambdas=LAMBDAS, log=print) ->
     log(f"bow_parity: {len(takes)} takes; argmax (as shipped) {res['argmax']:.3f} of notes; "
         f"{100 * share:.0f} % of note starts change the bow")
     for lam in lambdas:
-        o = note_bow_accuracy(takes, [parity_filter(p, c, ORACLE_FLIP, lam) for p, c in zip(posts, changes)])
-        s = note_bow_accuracy(takes, [parity_filter(p, c, share, lam) for p, c in zip(posts, starts)])
+        pairs = list(zip(posts, changes, starts, strict=True))
+        o = note_bow_accuracy(takes, [parity_filter(p, c, ORACLE_FLIP, lam) for p, c, _ in pairs])
+        s = note_bow_accuracy(takes, [parity_filter(p, n, share, lam) for p, _, n in pairs])
         res["oracle"][str(lam)], res["onsets"][str(lam)] = o, s
         log(f"bow_parity: lambda {lam:<5}: true stroke changes {o:.3f}, note starts {s:.3f}")
     return res
@@ -122,7 +123,8 @@ def model_file_posteriors(model: Path, takes: list) -> list[np.ndarray]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.bow_parity", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m offline_train.bow_parity",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--model", type=Path, required=True, help="a streaming model file (.onnx)")
     ap.add_argument("--data", type=Path, required=True, help="a built dataset (make data)")
     ap.add_argument("--split", default="test")
@@ -131,9 +133,11 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from .data import load_split
 
-    takes = [t for t in load_split(a.data, a.split) if t.notes is not None and (not a.source or t.source == a.source)]
+    takes = [t for t in load_split(a.data, a.split)
+             if t.notes is not None and (not a.source or t.source == a.source)]
     if not takes:
-        print(f"bow_parity: no {a.split} takes with notes{' from ' + a.source if a.source else ''} in {a.data}",
+        where = f" from {a.source}" if a.source else ""
+        print(f"bow_parity: no {a.split} takes with notes{where} in {a.data}",
               file=sys.stderr)
         return 2
     res = analyse(takes, model_file_posteriors(a.model, takes))

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 import time
@@ -52,6 +53,7 @@ from .data import (
 
 # ---------------------------------------------------------------- defaults (the paper's, DESIGN.md §6)
 LR = 1e-3
+COSINE_FLOOR = 0.05  # --lr-schedule cosine ends at this share of --lr
 BATCH_BF = 8
 BATCH_MOTION = 32
 WINDOW = 128  # frames per training window
@@ -251,6 +253,24 @@ def plot_curves(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def cosine_factor(step: int, steps: int, floor: float = COSINE_FLOOR) -> float:
+    """The learning rate's share at ``step`` of ``steps`` on a cosine decay from 1 to ``floor``."""
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / max(1, steps)))
+
+
+def stage_steps(a, stage: str) -> int:
+    """Optimiser steps of ``stage``: ``--steps``, or ``--bf-steps`` for the bowing/fingering stage."""
+    bf = getattr(a, "bf_steps", None)
+    return int(bf) if stage == "bf" and bf else int(a.steps)
+
+
+def stage_schedule(a, stage: str) -> str:
+    """Learning-rate schedule of ``stage``: ``--lr-schedule``, or ``--bf-lr-schedule`` for bowing/fingering
+    (the motion stage always follows ``--lr-schedule``)."""
+    bf = getattr(a, "bf_lr_schedule", None)
+    return bf if stage == "bf" and bf else getattr(a, "lr_schedule", "constant")
+
+
 def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take], stats: Stats,
                 run: Path, rank: int, world: int, device, log_rows: list[dict]) -> nn.Module:
     from tqdm import tqdm
@@ -285,10 +305,11 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         print("train: motion one-hots corrupted to frame error rates "
               + ", ".join(f"{h} {r:.2f}" for h, r in zip(L.HEADS, rates, strict=True)), file=sys.stderr)
     k = cfg.lookahead
-    bar = tqdm(total=a.steps, initial=step, desc=f"{stage} ({cfg.form})", disable=rank != 0, file=sys.stderr,
+    steps, schedule = stage_steps(a, stage), stage_schedule(a, stage)
+    bar = tqdm(total=steps, initial=step, desc=f"{stage} ({cfg.form})", disable=rank != 0, file=sys.stderr,
                dynamic_ncols=True)
     t0 = time.perf_counter()
-    while step < a.steps:
+    while step < steps:
         ddp.train()
         mel, lab, jts = sample_windows(train, batch, a.window + k, rng, weights)
         if stage == "bf":
@@ -300,6 +321,9 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
             x = torch.as_tensor(stats.norm_mel(mel_in)).to(device)
             oh = torch.as_tensor(corrupt_onehot(lab_in, rng, error_rates=rates)).to(device)
             loss = motion_loss(ddp(oh, x), torch.as_tensor(jts_out).to(device))
+        if schedule == "cosine":  # from the step, so --resume continues it
+            for g in opt.param_groups:
+                g["lr"] = a.lr * cosine_factor(step, steps)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(ddp.parameters(), GRAD_CLIP)
@@ -309,7 +333,7 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         bar.update()
         bar.set_postfix(loss=f"{loss_value:.4f}")
         row = {"stage": stage, "step": step, "train_loss": loss_value, "time_s": time.perf_counter() - t0}
-        if step % a.val_every == 0 or step == a.steps:
+        if step % a.val_every == 0 or step == steps:
             if rank == 0:
                 row.update(validate(stage, model, val, stats, cfg, device, bf))
                 save_checkpoint(ck_path, stage, model, opt, step, cfg, stats,
@@ -340,6 +364,13 @@ def parse_args(argv=None):
     ap.add_argument("--bow-weight", type=float, default=1.0,
                     help="weight of the bow-direction head in the bowing/fingering loss (others 1)")
     ap.add_argument("--lr", type=float, default=LR)
+    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                    help=f"constant --lr (the paper's), or a cosine decay to {COSINE_FLOOR:g} of it over the "
+                         "stage's steps")
+    ap.add_argument("--bf-steps", type=int, default=None,
+                    help="steps of the bowing/fingering stage (default --steps)")
+    ap.add_argument("--bf-lr-schedule", choices=("constant", "cosine"), default=None,
+                    help="schedule of the bowing/fingering stage (default --lr-schedule)")
     ap.add_argument("--val-every", type=int, default=VAL_EVERY)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")

@@ -447,13 +447,14 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     if "floor" in todo:
         wf, floor_ticks = wakeup_floor(floor_seconds)
         res["wakeup_floor_ms"] = wf
-        log(f"bench: the machine's floor, a bare loop woken every 1/60 s for {floor_seconds:.0f} s: late by p50 "
+        log(f"bench: the machine's floor, a bare loop woken every 1/60 s for {floor_seconds:.0f} s: "
+            f"late by p50 "
             f"{wf['p50']:.2f} p95 {wf['p95']:.2f} p99 {wf['p99']:.2f} max {wf['max']:.1f} ms; "
             f"{100 * wf['late_over_5ms']:.1f} % of ticks more than 5 ms late")
     png = out / "latency_histogram.png"
     floor_title = f"; bare loop, {floor_seconds:.0f} s" if floor_ticks is not None else ""
-    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {res['replay']['frames']} frames"
-                                   f"{floor_title}", floor_ticks):
+    if len(lat) and plot_histogram(lat, png, f"paced replay, {seconds:.0f} s, {res['replay']['frames']} "
+                                   f"frames{floor_title}", floor_ticks):
         res["histogram_png"] = str(png)
     if "response" in todo:
         res["response"] = response_latency(model)

@@ -131,7 +131,8 @@ class Stepper:
         want_shape = {h: [L.N_CLASSES[h]] for h in L.HEADS} | {"joints": [S.N_JOINTS, 3]}
         for name, tail in want_shape.items():
             shape = out_shapes[name]  # symbolic where onnxruntime could not infer a size: checked per call
-            if len(shape) != 2 + len(tail) or any(isinstance(d, int) and d != t for d, t in zip(shape[2:], tail)):
+            known = [(d, t) for d, t in zip(shape[2:], tail, strict=False) if isinstance(d, int)]
+            if len(shape) != 2 + len(tail) or any(d != t for d, t in known):
                 raise EngineError(f"{self.path}: output {name} has shape {shape}, expected [1, n, "
                                   f"{', '.join(map(str, tail))}] (DESIGN.md §4, §7)")
         mel_shape = ins["mel"].shape

@@ -17,7 +17,8 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     assert rep["frames"] >= 100 and rep["received_datagrams"] >= rep["frames"]
     assert 0 < rep["latency_ms"]["p50"] <= rep["latency_ms"]["p99"] <= rep["latency_ms"]["max"]
     rf = res["realtime_factor"]
-    assert 0 < rf["rtf"] < 1 and len(rf["passes"]) == 5 and min(rf["passes"]) <= rf["rtf"] <= max(rf["passes"])
+    assert 0 < rf["rtf"] < 1 and len(rf["passes"]) == 5
+    assert min(rf["passes"]) <= rf["rtf"] <= max(rf["passes"])
     assert res["streams"]["tried"] and res["streams"]["max_realtime_streams"] <= 2
     wf = res["wakeup_floor_ms"]
     assert wf["ticks"] >= 50 and 0 <= wf["p50"] <= wf["p99"] <= wf["max"] and 0 <= wf["late_over_5ms"] <= 1
@@ -34,7 +35,8 @@ def test_bench_only_some_parts(test_models, tmp_path, capsys):
                      "--out", str(out)]) == 0
     text = capsys.readouterr().out
     res = json.loads((out / "bench.json").read_text())
-    assert {"step_ms", "wakeup_floor_ms"} <= set(res) and not {"replay", "realtime_factor", "streams"} & set(res)
+    assert {"step_ms", "wakeup_floor_ms"} <= set(res)
+    assert not {"replay", "realtime_factor", "streams"} & set(res)
     assert "step cost" in text and "floor" in text and "replay latency" not in text
     assert not (out / "latency_histogram.png").exists()  # no replay, no histogram
     assert cli.main(["bench", "--model", str(test_models[0]), "--only", "step,speed", "--out", str(out)]) == 2

@@ -37,8 +37,8 @@ def test_the_command_on_a_tiny_dataset(tmp_path, test_models, capsys):
     rng = np.random.default_rng(3)
     (tmp_path / "test").mkdir()
     for i in range(2):
-        np.savez(tmp_path / "test" / f"t{i}.npz", **make_take(rng), performer=np.str_("p"), sound=np.str_("s"),
-                 piece=np.str_(f"piece{i}"), source=np.str_("synthetic"))
+        np.savez(tmp_path / "test" / f"t{i}.npz", **make_take(rng), performer=np.str_("p"),
+                 sound=np.str_("s"), piece=np.str_(f"piece{i}"), source=np.str_("synthetic"))
     out = tmp_path / "bp.json"
     assert BP.main(["--model", str(test_models[0]), "--data", str(tmp_path), "--source", "", "--out",
                     str(out)]) == 0

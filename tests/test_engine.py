@@ -134,7 +134,8 @@ def test_stepper_refuses_a_mismatched_model(test_models, tmp_path):
     consts = [onnx.helper.make_tensor(n, onnx.TensorProto.INT64, [1], [v]) for n, v in
               (("g_start", 0), ("g_end", 74), ("g_axis", 2))]
     m.graph.initializer.extend(consts)
-    m.graph.node.append(onnx.helper.make_node("Slice", ["joints_all", "g_start", "g_end", "g_axis"], ["joints"]))
+    m.graph.node.append(onnx.helper.make_node("Slice", ["joints_all", "g_start", "g_end", "g_axis"],
+                                              ["joints"]))
     out = next(o for o in m.graph.output if o.name == "joints")
     out.type.tensor_type.shape.dim[2].dim_value = 74
     onnx.save(m, str(tmp_path / "g.onnx"))

@@ -93,6 +93,19 @@ def test_a_few_steps_lower_the_loss(tiny, tmp_path):
     assert rc == 0 and torch.load(run / "bf.pt", weights_only=False)["step"] == 70
 
 
+def test_cosine_schedule_decays_the_learning_rate(tiny, tmp_path):
+    assert TR.cosine_factor(0, 100) == 1.0 and TR.cosine_factor(100, 100) == pytest.approx(TR.COSINE_FLOOR)
+    f = [TR.cosine_factor(i, 100) for i in range(101)]
+    assert all(a > b for a, b in zip(f, f[1:], strict=False))
+    assert f[50] == pytest.approx((1 + TR.COSINE_FLOOR) / 2)
+    run = tmp_path / "run"
+    assert TR.main(["--data", str(tiny), "--out", str(run), "--steps", "6", "--val-every", "6", "--window",
+                    "32",
+                    "--stage", "bf", "--lr", "0.002", "--lr-schedule", "cosine"]) == 0
+    lr = torch.load(run / "bf.pt", weights_only=False)["optim"]["param_groups"][0]["lr"]
+    assert lr == pytest.approx(0.002 * TR.cosine_factor(5, 6))  # what the last of the 6 steps used
+
+
 def test_source_balance_gives_every_source_an_equal_share():
     from offline_train.data import Take, take_weights
 

@@ -317,4 +317,4 @@ class _Handler(BaseHTTPRequestHandler):
         except OSError:  # the browser went away or stopped reading
             error = True
         finally:
-            viewer.count_client(-1, error=error)  # one step, so a reader never sees the leave without its error
+            viewer.count_client(-1, error=error)  # one step: no reader sees the leave without its error
