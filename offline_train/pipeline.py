@@ -2,8 +2,9 @@
 
     python -m offline_train.pipeline --data data/full --runs runs/default --jobs 2
 
-Runs (all ``rt`` preset, the same steps, every source an equal share of the
-training windows): the causal stack (look-ahead 0, the
+Runs (all ``rt`` preset, the same steps — the bowing/fingering stage
+:data:`BF_STEPS` on a cosine learning-rate decay, the motion stage ``--steps``
+— every source an equal share of the training windows): the causal stack (look-ahead 0, the
 engine's model), the bidirectional reference, the audio-only LSTM and
 single-branch baselines, and causal stacks with look-ahead 1, 2 and 4 for the
 latency/accuracy sweep. Then ``offline_train.export`` of the causal run, as
@@ -42,6 +43,10 @@ RUNS: tuple[tuple[str, tuple[str, ...]], ...] = (
 #: the bow-direction head's loss weight: bow direction is the weakest head (its cues, the dynamics
 #: within a stroke, are small); weighting it 3 raised it and string on YTVF validation and test
 BOW_WEIGHT = 3.0
+#: the bowing/fingering stage trains twice as long as the motion stage, its learning rate on a cosine
+#: decay: of the recipes tried, the lowest validation loss (2.85 against 3.02 for 3000 constant steps)
+BF_STEPS = 6000
+BF_SCHEDULE = "cosine"
 
 
 def _py(*args: str) -> list[str]:
@@ -56,7 +61,8 @@ def train_run(name: str, extra: tuple[str, ...], a) -> float:
     out.mkdir(parents=True, exist_ok=True)
     cmd = _py("offline_train.train", "--data", str(a.data), "--out", str(out), "--preset", "rt",
               "--steps", str(a.steps), "--val-every", str(a.val_every), "--threads", str(a.threads),
-              "--balance", "source", "--bow-weight", str(a.bow_weight), *extra)
+              "--balance", "source", "--bow-weight", str(a.bow_weight), "--bf-steps", str(a.bf_steps),
+              "--bf-lr-schedule", a.bf_schedule, *extra)
     print(f"pipeline: {name}: {' '.join(cmd[2:])} (log {out / 'train.log'})", flush=True)
     t0 = time.perf_counter()
     with open(out / "train.log", "w") as log:
@@ -89,7 +95,11 @@ def main(argv=None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("data/full"), help="a build_dataset folder")
     ap.add_argument("--runs", type=Path, default=Path("runs/default"), help="folder for the run folders")
-    ap.add_argument("--steps", type=int, default=3000, help="training steps per stage")
+    ap.add_argument("--steps", type=int, default=3000, help="training steps of the motion stage")
+    ap.add_argument("--bf-steps", type=int, default=BF_STEPS,
+                    help="training steps of the bowing/fingering stage")
+    ap.add_argument("--bf-schedule", choices=("constant", "cosine"), default=BF_SCHEDULE,
+                    help="the bowing/fingering stage's learning-rate schedule")
     ap.add_argument("--val-every", type=int, default=1500)
     ap.add_argument("--bow-weight", type=float, default=BOW_WEIGHT,
                     help="weight of the bow-direction head in the bowing/fingering loss")
@@ -127,6 +137,7 @@ def main(argv=None) -> int:
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")
     timing = {"train_wall_s": round(train_wall, 1), "jobs": a.jobs, "threads": a.threads, "steps": a.steps,
+              "bf_steps": a.bf_steps, "bf_schedule": a.bf_schedule,
               "run_s": {k: round(v, 1) for k, v in secs.items()},
               "total_s": round(time.perf_counter() - t0, 1)}
     (a.runs / "timing.json").write_text(json.dumps(timing, indent=2))
@@ -142,7 +153,7 @@ def main(argv=None) -> int:
         (a.ship / "default.eval.md").write_text(
             "# The default model's evaluation\n\n"
             f"Trained by `python -m offline_train.pipeline --data {a.data} --steps {a.steps} "
-            f"--bow-weight {a.bow_weight:g}`; "
+            f"--bf-steps {a.bf_steps} --bf-schedule {a.bf_schedule} --bow-weight {a.bow_weight:g}`; "
             + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread).\n\n"
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"

@@ -27,12 +27,13 @@ def ytvf_tiny(tmp_path_factory):
 
 def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
     runs, ship = tmp_path / "runs", tmp_path / "ship"
-    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--val-every", "4",
-                    "--jobs", "2", "--ship", str(ship)]) == 0
+    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--bf-steps", "6",
+                    "--val-every", "4", "--jobs", "2", "--ship", str(ship)]) == 0
     for name, _ in PL.RUNS:
         assert (runs / name / "motion.pt").exists(), name
     args = json.loads((runs / "causal" / "config.json").read_text())["args"]
-    assert args["bow_weight"] == str(PL.BOW_WEIGHT)
+    assert args["bow_weight"] == str(PL.BOW_WEIGHT) and args["bf_lr_schedule"] == "cosine"
+    assert args["bf_steps"] == "6" and args["steps"] == "4"
     # the shipped files: an int8 default and its float32 twin, both evaluated as model files
     assert Stepper(ship / "default.onnx").info.weights == "int8"
     assert Stepper(ship / "default-fp32.onnx").info.weights == "float32"
@@ -43,7 +44,7 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
         assert res["model_files"]["default-fp32.onnx"]["L1"] == pytest.approx(res["causal"]["L1"], rel=1e-4)
     assert "latency_sweep" in json.loads((ship / "default.eval.json").read_text())
     md = (ship / "default.eval.md").read_text()
-    assert "--bow-weight 3" in md and "default.onnx (model file)" in md
+    assert "--bf-steps 6 --bf-schedule cosine --bow-weight 3" in md and "default.onnx (model file)" in md
     timing = json.loads((runs / "timing.json").read_text())
     assert timing["steps"] == 4 and set(timing["run_s"]) == {n for n, _ in PL.RUNS}
     # a second call keeps what is trained
