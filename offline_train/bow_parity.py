@@ -108,18 +108,10 @@ def analyse(takes: list, posts: list[np.ndarray], lambdas=LAMBDAS, log=print) ->
 
 def model_file_posteriors(model: Path, takes: list) -> list[np.ndarray]:
     """Each take's bow posteriors (T, 3) from a streaming model file, aligned with the frames."""
-    from . import train as TR
-    from .evaluate import MODEL_FILE_BLOCK, open_model_file
+    from .evaluate import open_model_file, stream_model_file
 
     st = open_model_file(model, takes[0].fps)
-    out = []
-    for t in takes:
-        st.reset()
-        mel = t.mel.astype(np.float32)
-        post = np.concatenate([st.step(mel[i : i + MODEL_FILE_BLOCK]).posteriors["bow"]
-                               for i in range(0, len(mel), MODEL_FILE_BLOCK)])
-        out.append(TR.align_lookahead(post, st.lookahead))
-    return out
+    return [stream_model_file(st, t).posteriors["bow"] for t in takes]
 
 
 def main(argv=None) -> int:

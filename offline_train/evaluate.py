@@ -270,18 +270,29 @@ def open_model_file(path: Path, fps: int):
     return st
 
 
+def stream_model_file(stepper, take: Take):
+    """A model file's outputs for a whole take, streamed in blocks with the states carried.
+
+    Returns a :class:`realtime.stepper.StepOutput` aligned with the frames
+    (look-ahead undone): posteriors (T, C) per head, joints (T, 75, 3) body-normalised m.
+    """
+    from realtime.stepper import StepOutput
+
+    stepper.reset()
+    mel = take.mel.astype(np.float32)
+    outs = [stepper.step(mel[i : i + MODEL_FILE_BLOCK]) for i in range(0, len(mel), MODEL_FILE_BLOCK)]
+    k = stepper.lookahead
+    post = {h: TR.align_lookahead(np.concatenate([o.posteriors[h] for o in outs]), k) for h in L.HEADS}
+    return StepOutput(post, TR.align_lookahead(np.concatenate([o.joints for o in outs]), k))
+
+
 def predict_model_file(stepper, take: Take) -> tuple[np.ndarray, np.ndarray]:
     """A model file's answers for a whole take, streamed.
 
     Returns joints (T, 75, 3) m of the take's player and codes (T, 4), aligned with the frames.
     """
-    stepper.reset()
-    mel = take.mel.astype(np.float32)
-    outs = [stepper.step(mel[i : i + MODEL_FILE_BLOCK]) for i in range(0, len(mel), MODEL_FILE_BLOCK)]
-    k = stepper.lookahead
-    joints = TR.align_lookahead(np.concatenate([o.joints for o in outs]).astype(np.float64), k)
-    codes = TR.align_lookahead(np.concatenate([o.codes() for o in outs]), k)
-    return joints * take.scale, codes
+    out = stream_model_file(stepper, take)
+    return out.joints.astype(np.float64) * take.scale, out.codes()
 
 
 def smooth_as_streamed(joints: np.ndarray, fps: int) -> np.ndarray:

@@ -405,14 +405,18 @@ def plot_histogram(lat_ms: np.ndarray, path: Path, title: str, floor_ms: np.ndar
 PARTS = ("step", "replay", "rtf", "streams", "floor", "response")  # run_bench's measurements, in order
 
 
+class BenchPartsError(ValueError):
+    """``only`` names no measurement, or one that :func:`run_bench` does not have."""
+
+
 def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out: Path = Path("out/bench"),
               threads: int = 1, stream_seconds: float = 20.0, floor_seconds: float = 30.0, log=print,
               only: set[str] | None = None) -> dict:
     """Every measurement of :data:`PARTS` (or those in ``only``); prints them, writes bench.json (and the
     histogram when the replay ran)."""
     todo = set(PARTS) if only is None else set(only)
-    if todo - set(PARTS):
-        raise ValueError(f"unknown bench parts {sorted(todo - set(PARTS))}; expected some of {PARTS}")
+    if not todo or todo - set(PARTS):
+        raise BenchPartsError(f"expected a comma-separated list of {', '.join(PARTS)}")
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {"model": str(model), "machine": {"cpus": os.cpu_count()}}
     from .stepper import Stepper

@@ -379,20 +379,18 @@ def cmd_listen(a) -> int:
 
 
 def cmd_bench(a) -> int:
-    from .bench import run_bench
+    from .bench import BenchPartsError, run_bench
 
     if a.seconds < 1 or a.max_streams < 1 or a.stream_seconds < 1 or a.floor_seconds < 1:
         raise EngineError("--seconds, --stream-seconds, --floor-seconds (≥ 1) and --max-streams (≥ 1) "
                           "must be positive")
-    only = None
-    if a.only is not None:
-        from .bench import PARTS
-
-        only = {p.strip() for p in a.only.split(",") if p.strip()}
-        if not only or only - set(PARTS):
-            raise EngineError(f"--only {a.only!r}: expected a comma-separated list of {', '.join(PARTS)}")
-    run_bench(model_path(a.model), seconds=a.seconds, max_streams=a.max_streams, out=a.out,
-              threads=a.threads, stream_seconds=a.stream_seconds, floor_seconds=a.floor_seconds, only=only)
+    only = None if a.only is None else {p.strip() for p in a.only.split(",") if p.strip()}
+    try:
+        run_bench(model_path(a.model), seconds=a.seconds, max_streams=a.max_streams, out=a.out,
+                  threads=a.threads, stream_seconds=a.stream_seconds, floor_seconds=a.floor_seconds,
+                  only=only)
+    except BenchPartsError as e:
+        raise EngineError(f"--only {a.only!r}: {e}") from e
     return 0
 
 

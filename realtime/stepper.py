@@ -32,6 +32,11 @@ from .errors import EngineError
 IN_STATE, OUT_STATE = "in_state_", "out_state_"
 
 
+def out_state(name: str) -> str:
+    """The output that carries input state ``name`` (``in_state_X`` → ``out_state_X``)."""
+    return OUT_STATE + name[len(IN_STATE):]
+
+
 @dataclass
 class StepOutput:
     """One call's answers, n frames: posteriors per head (n, C) and joints (n, 75, 3) m, native frame."""
@@ -90,7 +95,7 @@ class Stepper:
         except ModelFileError as e:
             raise EngineError(str(e)) from e
         self._check_graph()
-        self._out_names = list(L.HEADS) + ["joints"] + [OUT_STATE + n[len(IN_STATE):] for n in self._states]
+        self._out_names = list(L.HEADS) + ["joints"] + [out_state(n) for n in self._states]
         self._bind_one_frame()
         self.reset()
 
@@ -113,7 +118,7 @@ class Stepper:
             bind(io, "mel", self._mel1, False)
             for n in self._states:
                 bind(io, n, self._sets[a][n], False)
-                bind(io, OUT_STATE + n[len(IN_STATE):], self._sets[1 - a][n], True)
+                bind(io, out_state(n), self._sets[1 - a][n], True)
             for name, arr in self._out1.items():
                 bind(io, name, arr, True)
             self._bindings.append(io)
@@ -143,7 +148,7 @@ class Stepper:
         for name, i in ins.items():
             if name == "mel":
                 continue
-            if not name.startswith(IN_STATE) or OUT_STATE + name[len(IN_STATE):] not in outs:
+            if not name.startswith(IN_STATE) or out_state(name) not in outs:
                 raise EngineError(f"{self.path}: input {name!r} is neither 'mel' nor an in_state_X with a "
                                   "matching out_state_X output")
             if not all(isinstance(d, int) for d in i.shape):
