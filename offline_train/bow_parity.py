@@ -93,16 +93,20 @@ def analyse(takes: list, posts: list[np.ndarray], lambdas=LAMBDAS, log=print) ->
     starts = [note_starts(t.notes, len(t), t.fps) for t in takes]
     share = float(sum((c & s).sum() for c, s in zip(changes, starts, strict=True))
                   / max(1, sum(s.sum() for s in starts)))
-    res = {"takes": len(takes), "argmax": note_bow_accuracy(takes, [p.argmax(-1) for p in posts]),
-           "onsets_changing_the_bow": share, "oracle": {}, "onsets": {}}
-    log(f"bow_parity: {len(takes)} takes; argmax (as shipped) {res['argmax']:.3f} of notes; "
+    argmax = note_bow_accuracy(takes, [p.argmax(-1) for p in posts])
+    log(f"bow_parity: {len(takes)} takes; argmax (as shipped) {argmax:.3f} of notes; "
         f"{100 * share:.0f} % of note starts change the bow")
+    oracle: dict[str, float] = {}
+    onsets: dict[str, float] = {}
+    pairs = list(zip(posts, changes, starts, strict=True))
     for lam in lambdas:
-        pairs = list(zip(posts, changes, starts, strict=True))
-        o = note_bow_accuracy(takes, [parity_filter(p, c, ORACLE_FLIP, lam) for p, c, _ in pairs])
-        s = note_bow_accuracy(takes, [parity_filter(p, n, share, lam) for p, _, n in pairs])
-        res["oracle"][str(lam)], res["onsets"][str(lam)] = o, s
-        log(f"bow_parity: lambda {lam:<5}: true stroke changes {o:.3f}, note starts {s:.3f}")
+        o = oracle[str(lam)] = note_bow_accuracy(
+            takes, [parity_filter(p, c, ORACLE_FLIP, lam) for p, c, _ in pairs])
+        n = onsets[str(lam)] = note_bow_accuracy(
+            takes, [parity_filter(p, s, share, lam) for p, _, s in pairs])
+        log(f"bow_parity: lambda {lam:<5}: true stroke changes {o:.3f}, note starts {n:.3f}")
+    res = {"takes": len(takes), "argmax": argmax, "onsets_changing_the_bow": share, "oracle": oracle,
+           "onsets": onsets}
     return res
 
 
