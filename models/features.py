@@ -25,6 +25,7 @@ numpy and librosa only: the engine imports this without torch.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -93,15 +94,17 @@ def n_frames_for(n_samples: int, cfg: FeatureConfig) -> int:
 
 
 @lru_cache(maxsize=8)
-def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The periodic Hann window and the mel filterbank as its nonzero weights.
 
     The filterbank (n_mels, n_fft//2 + 1) is ~98 % zeros; kept sparse, a frame's
     mel energies cost a 1 000-element gather and segment sums instead of a
     0.5 MB matrix product (which also evicted the model's weights from the
-    cache on every frame). Returns the window and (bins, weights, bands,
-    starts): the nonzero entries in band order, the bands that have any, and
-    where each of those begins.
+    cache on every frame). Returns the window and the nonzero entries in band
+    order as (parts, weights, starts) over the spectrum's interleaved real and
+    imaginary parts (see below), with where each band begins. A band with no
+    nonzero weight (possible for narrow low bands) gets one entry of weight 0,
+    so every band has a segment and sums to 0 energy.
     """
     import librosa  # deferred: the import costs ~1 s and only this needs it
 
@@ -109,19 +112,25 @@ def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
     fb = librosa.filters.mel(
         sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels, fmin=cfg.fmin, fmax=cfg.fmax
     ).astype(np.float64)
-    rows, bins = np.nonzero(fb)  # row-major: sorted by band
-    bands = np.unique(rows)  # an empty band (possible for narrow low bands) stays at 0 energy
-    return window, (bins, fb[rows, bins], bands, np.searchsorted(rows, bands))
+    empty = np.all(fb == 0, axis=1)  # (n_mels,) bool
+    fb[empty, 0] = np.finfo(np.float64).tiny  # a placeholder nonzero, so that np.nonzero lists it
+    rows, bins = np.nonzero(fb)  # row-major: sorted by band, every band present
+    weights = np.where(empty[rows], 0.0, fb[rows, bins])
+    starts = np.searchsorted(rows, np.arange(cfg.n_mels))
+    # on the spectrum viewed as interleaved (re, im) floats, a bin's power is the sum of its two squares:
+    # each nonzero weight is listed twice, for its bin's real and imaginary parts
+    parts = np.stack([2 * bins, 2 * bins + 1], axis=1).ravel()
+    return window, parts, np.repeat(weights, 2), 2 * starts
 
 
 def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel."""
-    window, (bins, weights, bands, starts) = _analysis(cfg)
-    spec = np.fft.rfft(windows * window, axis=-1)
-    power = spec.real**2 + spec.imag**2  # (F, n_fft//2 + 1)
-    mel = np.zeros((len(power), cfg.n_mels))
-    mel[:, bands] = np.add.reduceat(power[:, bins] * weights, starts, axis=1)  # (F, n_mels)
-    return np.log(mel + cfg.log_floor).astype(np.float32)
+    window, parts, weights, starts = _analysis(cfg)
+    spec = np.fft.rfft(windows * window, axis=-1)  # (F, n_fft//2 + 1) complex128
+    sq = np.square(spec.view(np.float64))  # (F, 2·bins): re², im² side by side
+    mel = np.add.reduceat(sq[:, parts] * weights, starts, axis=1)  # (F, n_mels) mel power
+    mel += cfg.log_floor
+    return np.log(mel).astype(np.float32)
 
 
 def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
@@ -129,13 +138,14 @@ def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
 
     Raises :class:`FeatureError` for anything but a finite 1-D float signal.
     """
-    a = np.asarray(audio)
+    a = audio if isinstance(audio, np.ndarray) else np.asarray(audio)
     if a.ndim != 1:
         raise FeatureError(f"{what}: expected mono audio of shape (N,), got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.floating):
+    if a.dtype.kind != "f":
         raise FeatureError(f"{what}: expected float samples in [-1, 1], got dtype {a.dtype}")
     a = a.astype(np.float64, copy=False)
-    if not np.all(np.isfinite(a)):
+    # a NaN or inf makes the sum non-finite; only a non-finite sum (or an overflowing one) needs a closer look
+    if not math.isfinite(a.sum()) and not np.all(np.isfinite(a)):
         raise FeatureError(f"{what}: contains NaN or infinite samples")
     return a
 

@@ -10,7 +10,12 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
    dropped frames;
 3. *real-time factor on one core*: the whole engine unpaced (features, model,
    smoothing, OSC encoding and sending) pinned to one CPU, wall time / audio
-   time;
+   time, with the OSC going to a local receiver that sleeps between
+   datagrams (as Unity's, TouchDesigner's and Pd's do); beside it, passes
+   taken in turn with the same one sent to a receiver that polls (never
+   sleeps) and with no OSC at all. Waking a sleeping process on another CPU
+   is work the sender's CPU does once per frame (on a virtual machine an
+   expensive one); the difference between the first two passes is that cost;
 4. *concurrent streams*: N independent engine processes (one thread each),
    loaded first and then replaying in real time together; N is doubled,
    then refined, up to
@@ -56,10 +61,11 @@ STARTUP_TIMEOUT_S = 120.0  # s, the concurrent-streams bench waits this long for
 
 _DRAIN_CODE = """
 import socket, sys, threading
+POLL = {poll}
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
 s.bind(("127.0.0.1", 0))
-s.settimeout(0.2)
+s.setblocking(False) if POLL else s.settimeout(0.2)
 print(s.getsockname()[1], flush=True)
 stop = threading.Event()
 threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
@@ -68,7 +74,7 @@ while not stop.is_set():
     try:
         nbytes += len(s.recv(65536))
         n += 1
-    except (TimeoutError, OSError):
+    except OSError:  # nothing yet (a timeout, or nothing to read when polling)
         pass
 print(n, nbytes, flush=True)
 """
@@ -80,10 +86,14 @@ class Drain:
     A process of its own, as a real receiver (Unity, TouchDesigner) is: a
     receiving thread inside the engine's interpreter would compete with it for
     the GIL and add its waits to the measured latency.
+
+    ``polling``: the receiver never sleeps (a non-blocking receive in a busy
+    loop, one CPU at 100 %), so a datagram never has to wake it.
     """
 
-    def __init__(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", _DRAIN_CODE], stdin=subprocess.PIPE,
+    def __init__(self, polling: bool = False) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", _DRAIN_CODE.format(poll=bool(polling))],
+                                     stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         self.port = int(self.proc.stdout.readline())
@@ -178,49 +188,76 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     return st, np.array(lat)
 
 
-def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
-    """Unpaced engine over the demo ``repeats`` times, pinned to one CPU: wall / audio time per pass.
+RTF_RECEIVERS = ("sleeping", "polling", "none")  # realtime_factor's far ends; the first gives `rtf`
+RTF_WARM_UP_S = 5.0  # s of audio streamed, untimed, before each timed pass
 
-    ``rtf`` is the median pass (a pass is ~2 s here, so one pause of the
-    virtual machine moves a single pass, not the figure); every pass is kept
-    in ``passes``.
+
+def _pin(pid: int, cpus: set[int]) -> None:
+    if hasattr(os, "sched_setaffinity") and cpus:
+        try:
+            os.sched_setaffinity(pid, cpus)
+        except OSError:
+            pass
+
+
+def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
+    """Unpaced engine over the demo ``repeats`` times per far end, pinned to one CPU: wall / audio time.
+
+    Passes are taken in turn for each of :data:`RTF_RECEIVERS`: OSC to a
+    local receiver that sleeps between datagrams, the same OSC to one that
+    polls, no OSC. ``rtf`` is the median pass of the first (a pass is ~2 s,
+    so one pause of the virtual machine moves a single pass, not the figure)
+    with its ``passes``; ``by_receiver`` has every far end's median and passes.
+    The receivers run on the other CPUs.
     """
     from .sources import FileSource
 
-    drain = Drain()  # started before pinning: the receiver is another program, on another core
-    pinned = False
-    if hasattr(os, "sched_setaffinity"):
-        try:
-            old = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, {min(old)})
-            pinned = True
-            if len(old) > 1:
-                os.sched_setaffinity(drain.proc.pid, old - {min(old)})
-        except OSError:
-            old = None
-    out, sink = _osc_sink(drain.port)
-    eng = _engine(model, [sink], threads=threads, max_lag_s=None)
-    passes: list[float] = []
+    sleeping = Drain()  # started before pinning: the receiver is another program, on another core
+    old = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    _pin(0, {min(old)} if old else set())
+    pinned = bool(old) and os.sched_getaffinity(0) == {min(old)}
+    others = old - {min(old)} if len(old) > 1 else old
+    _pin(sleeping.proc.pid, others)
+    outs = [_osc_sink(sleeping.port)]
+    eng = _engine(model, [], threads=threads, max_lag_s=None)
+    passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
     audio_s, wall = 0.0, 0.0
     try:
         for _ in range(repeats):
-            eng.reset()
-            src = FileSource(DEMO_AUDIO, paced=False)
-            t0 = time.perf_counter()
-            eng.run(src.chunks(), flush=True)
-            took = time.perf_counter() - t0
-            audio = eng.stats.frames / eng.fps
-            passes.append(took / audio)
-            wall += took
-            audio_s += audio
-            src.close()
+            for receiver in RTF_RECEIVERS:
+                polling = Drain(polling=True) if receiver == "polling" else None
+                if polling is not None:
+                    _pin(polling.proc.pid, others)
+                    outs.append(_osc_sink(polling.port))
+                eng.sinks = [] if receiver == "none" else [outs[-1][1] if polling else outs[0][1]]
+                eng.reset()  # a few seconds first: the far end and the machine settle to this pass
+                warm = FileSource(DEMO_AUDIO, paced=False, duration=RTF_WARM_UP_S)
+                eng.run(warm.chunks())
+                warm.close()
+                eng.reset()
+                src = FileSource(DEMO_AUDIO, paced=False)
+                t0 = time.perf_counter()
+                eng.run(src.chunks(), flush=True)
+                took = time.perf_counter() - t0
+                src.close()
+                if polling is not None:
+                    outs.pop()[0].close()
+                    polling.close()
+                audio = eng.stats.frames / eng.fps
+                passes[receiver].append(took / audio)
+                if receiver == RTF_RECEIVERS[0]:
+                    wall += took
+                    audio_s += audio
     finally:
-        out.close()
-        drain.close()
-        if pinned and old:
-            os.sched_setaffinity(0, old)
-    return {"rtf": float(np.median(passes)), "passes": passes, "audio_s": audio_s, "wall_s": wall,
-            "pinned_to_one_cpu": pinned}
+        for o, _ in outs:
+            o.close()
+        sleeping.close()
+        if pinned:
+            _pin(0, old)
+    by = {r: {"rtf": float(np.median(v)), "passes": v} for r, v in passes.items()}
+    return {"rtf": by[RTF_RECEIVERS[0]]["rtf"], "passes": passes[RTF_RECEIVERS[0]], "audio_s": audio_s,
+            "wall_s": wall, "pinned_to_one_cpu": pinned, "by_receiver": by,
+            "received_datagrams": sleeping.count}
 
 
 def _stream_worker(model: str, seconds: float, result: str, go: str, port: int) -> None:
@@ -441,8 +478,11 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
             f"{st['dropped']} dropped, {st['received_datagrams']} datagrams received")
     if "rtf" in todo:
         rf = res["realtime_factor"] = realtime_factor(model, threads=threads)
-        log(f"bench: real-time factor on one core {rf['rtf']:.4f} (median of {len(rf['passes'])} passes over "
-            f"the demo: {' '.join(f'{v:.4f}' for v in rf['passes'])})")
+        by = rf["by_receiver"]
+        log(f"bench: real-time factor on one core {rf['rtf']:.4f}, OSC to a sleeping local receiver (median "
+            f"of {len(rf['passes'])} passes over the demo: {' '.join(f'{v:.4f}' for v in rf['passes'])}); "
+            f"in turn with it: {by['polling']['rtf']:.4f} to a polling receiver, {by['none']['rtf']:.4f} "
+            "without OSC")
     if "streams" in todo:
         res["streams"] = concurrent_streams(model, max_streams, stream_seconds, log=log)
         log(f"bench: {res['streams']['max_realtime_streams']} streams in real time at once "

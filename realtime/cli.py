@@ -179,9 +179,8 @@ class OscSink:
         self.out = out
 
     def __call__(self, frame) -> None:
-        self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence)
-        if frame.onset:
-            self.out.send_note_onset(frame.index, frame.time_s)
+        self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence,
+                            frame.onset)
 
 
 class StatusLine:

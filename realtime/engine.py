@@ -72,9 +72,14 @@ class Frame:
     joints: np.ndarray
     codes: np.ndarray  # (4,) int8, DESIGN.md §4
     confidence: np.ndarray  # (4,) float32
-    posteriors: dict[str, np.ndarray]
+    heads: np.ndarray  # (4, HEAD_WIDTH) float32: the posteriors side by side (realtime.stepper.StepOutput)
     onset: bool
     t_handover: float  # perf_counter of the hand-over of its last sample
+
+    @property
+    def posteriors(self) -> dict[str, np.ndarray]:
+        """Each head's posteriors (C,), by head name."""
+        return {h: self.heads[j, : L.N_CLASSES[h]] for j, h in enumerate(L.HEADS)}
 
 
 Sink = Callable[[Frame], None]
@@ -149,7 +154,7 @@ class Engine:
         if self.smoother is not None:
             self.smoother.reset()
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
-        self._prev_playing: tuple | None = None
+        self._prev_playing: list[int] | None = None
         self._last_sent_slot = -1
         self.stats = EngineStats()
         self._next_status = time.perf_counter() + STATUS_PERIOD_S
@@ -184,9 +189,9 @@ class Engine:
             if self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s:
                 self._skip(len(samples))
             elif len(samples):
-                bad = ~np.isfinite(samples)
-                if bad.any():  # sources clean samples; this guards against any that do not
-                    samples = np.where(bad, 0.0, samples)
+                # sources clean samples; this guards against any that do not (a NaN or inf makes the sum so)
+                if not math.isfinite(samples.sum()) and not np.isfinite(samples).all():
+                    samples = np.where(np.isfinite(samples), samples, 0.0)
                 frames = self.features.push(samples)
                 if len(frames):
                     tail = self.features.pending_samples
@@ -212,43 +217,42 @@ class Engine:
     def _answer(self, mel: np.ndarray, chunk, t_took: float, tail_samples: int) -> None:
         out = self.stepper.step(mel)
         codes, conf = out.codes(), out.confidence()
-        k = self.stepper.lookahead
-        n = len(out)
-        newest_input = self.stepper.frames_in - 1  # feature frame index of the newest input frame
+        k, hop, n = self.stepper.lookahead, self.hop, len(out)
+        first_in = self.stepper.frames_in - n  # feature frame index of this call's first input frame
+        if chunk is not None:
+            end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
+        stats, smoother, scale = self.stats, self.smoother, self.scale
+        played = codes.tolist()  # (n, 4) plain ints, for the onset rule
         for i in range(n):
-            f_in = newest_input - (n - 1 - i)  # input frame of this output row
-            f = f_in - k + self.frame_offset  # the frame it describes, in stream numbering
-            if f_in - k < 0:
+            f_in = first_in + i  # input frame of this output row
+            if f_in < k:
                 continue
+            f = f_in - k + self.frame_offset  # the frame it describes, in stream numbering
             if chunk is not None:
                 # media time of the frame's last sample: the chunk's end minus what came after it
-                after = tail_samples + (n - 1 - i + k) * self.hop
-                time_s = float(chunk.media_time) - after / self.sr
-                t_hand = float(chunk.t_handover)
+                time_s = end_s - (tail_samples + (n - 1 - i + k) * hop) / self.sr
             else:  # flushed frames of a finished file
-                time_s = (f + 1) / self.fps
-                t_hand = t_took
+                time_s, t_hand = (f + 1) / self.fps, t_took
             joints = out.joints[i]
-            if self.smoother is not None:
-                joints = self.smoother(joints, time_s)
-            if self.scale != 1.0:
-                joints = joints * self.scale
-            frame = Frame(f, time_s, joints, codes[i], conf[i], {h: p[i] for h, p in out.posteriors.items()},
-                          self._onset(codes[i]), t_hand)
+            if smoother is not None:
+                joints = smoother(joints, time_s)
+            if scale != 1.0:
+                joints = joints * scale
+            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], self._onset(played[i]), t_hand)
             self.current = frame
-            self.stats.frames += 1
+            stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))
             if slot != self._last_sent_slot:
                 self._last_sent_slot = slot
                 self._emit(frame)
             t_sent = time.perf_counter()
-            self.stats.latency.add(1000.0 * (t_sent - t_hand))
-            self.stats.compute.add(1000.0 * (t_sent - t_took))
-            self.stats.recent_latency.add(1000.0 * (t_sent - t_hand))
+            latency = 1000.0 * (t_sent - t_hand)
+            stats.latency.add(latency)
+            stats.compute.add(1000.0 * (t_sent - t_took))
+            stats.recent_latency.add(latency)
 
-    def _onset(self, codes: np.ndarray) -> bool:
+    def _onset(self, playing: list[int]) -> bool:
         """A note starts when the played (bow, string, finger, position) changes while a string sounds."""
-        playing = tuple(int(c) for c in codes)
         onset = playing[STRING] != NONE_STRING and playing != self._prev_playing
         self._prev_playing = playing
         return onset

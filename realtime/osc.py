@@ -61,7 +61,7 @@ ADDR_STATUS = "/syncviolin/status"
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 _BUNDLE_HEAD = b"#bundle\0"
 _BOW, _STRING = HEADS.index("bow"), HEADS.index("string")
-_N_CODES = np.array([N_CLASSES[h] for h in HEADS])
+_N_CODES = tuple(N_CLASSES[h] for h in HEADS)
 
 
 class OscError(ValueError):
@@ -145,18 +145,19 @@ def pack_bundles(messages: Sequence[bytes], timetag: int = IMMEDIATELY) -> list[
 
 
 def _check_frame(joints: np.ndarray, codes: np.ndarray, confidence: np.ndarray) -> tuple[list, list]:
-    j = np.asarray(joints)
-    if j.shape != (N_JOINTS, 3):
-        raise ValueError(f"expected joints of shape ({N_JOINTS}, 3), got {j.shape}")
+    """The frame's codes and confidences as plain lists, after checking all three (ValueError if wrong)."""
+    if np.shape(joints) != (N_JOINTS, 3):
+        raise ValueError(f"expected joints of shape ({N_JOINTS}, 3), got {np.shape(joints)}")
     c = np.asarray(codes)
-    if c.shape != (len(HEADS),) or not np.issubdtype(c.dtype, np.integer):
+    if c.shape != (len(HEADS),) or c.dtype.kind not in "iu":
         raise ValueError(f"expected integer codes of shape (4,) in order {HEADS}, got {c.dtype} {c.shape}")
-    if (c < 0).any() or (c >= _N_CODES).any():
-        raise ValueError(f"expected codes in 0..{(_N_CODES - 1).tolist()} for {HEADS}, got {c.tolist()}")
+    cl = c.tolist()
+    if not all(0 <= v < n for v, n in zip(cl, _N_CODES, strict=True)):
+        raise ValueError(f"expected codes in 0..{[n - 1 for n in _N_CODES]} for {HEADS}, got {cl}")
     p = np.asarray(confidence)
     if p.shape != (len(HEADS),):
         raise ValueError(f"expected confidence of shape (4,) in order {HEADS}, got {p.shape}")
-    return c.tolist(), p.astype(np.float64).tolist()
+    return cl, p.tolist()
 
 
 class FrameEncoder:
@@ -171,6 +172,7 @@ class FrameEncoder:
         self._playing_head = _osc_string(ADDR_PLAYING, "address") + _pad(b",ifiiiiffff")
         self._joints_head = _osc_string(ADDR_JOINTS, "address") + _pad(b",if" + b"f" * (3 * N_JOINTS))
         _check_size(self._joints_head + bytes(4 * (2 + 3 * N_JOINTS)), "OSC message /syncviolin/joints")
+        self._vals = np.zeros((N_JOINTS, 3), ">f4")  # a frame's coordinates, big-endian float32
         if profile == "joints":
             self._layout_joint_bundles()
 
@@ -206,7 +208,13 @@ class FrameEncoder:
                confidence: np.ndarray) -> list[bytes]:
         """The datagrams of one frame: joints (75, 3) native metres, codes (4,) int, confidence (4,) 0…1."""
         c, p = _check_frame(joints, codes, confidence)
-        vals = np.asarray(convert_coords(joints, self.coords), dtype=">f4")  # (75, 3) big-endian float32
+        return self.encode_checked(frame, time_s, joints, c, p)
+
+    def encode_checked(self, frame: int, time_s: float, joints: np.ndarray, c: list[int],
+                       p: list[float]) -> list[bytes]:
+        """:meth:`encode` of a frame already checked by ``_check_frame`` (codes and confidences as lists)."""
+        vals = self._vals
+        vals[...] = convert_coords(joints, self.coords)
         playing = self.playing(frame, time_s, c, p)
         if self.profile == "frame":
             return [self._joints_head + struct.pack(">if", frame, time_s) + vals.tobytes(), playing]
@@ -335,13 +343,17 @@ class OscOutput:
                     st["bytes"] += n
 
     def send_frame(self, frame: int, time_s: float, joints: np.ndarray, codes: np.ndarray,
-                   confidence: np.ndarray) -> None:
+                   confidence: np.ndarray, onset: bool = False) -> None:
         """Send one frame: joints (75, 3) float metres in the native (zup) frame, codes (4,) int bow, string,
-        finger, position, confidence (4,) 0…1; then bow/string events where the codes changed."""
-        datagrams = self.encoder.encode(frame, time_s, joints, codes, confidence)
-        c = [int(v) for v in codes]
-        datagrams += event_datagrams(self._prev_codes, c, frame, time_s)
-        self._prev_codes = c
+        finger, position, confidence (4,) 0…1; then bow/string events where the codes changed, and the note
+        event when ``onset``."""
+        c, p = _check_frame(joints, codes, confidence)
+        datagrams = self.encoder.encode_checked(frame, time_s, joints, c, p)
+        if c != self._prev_codes:
+            datagrams += event_datagrams(self._prev_codes, c, frame, time_s)
+            self._prev_codes = c
+        if onset:
+            datagrams.append(note_datagram(frame, time_s))
         self._send(datagrams)
 
     def send_note_onset(self, frame: int, time_s: float) -> None:

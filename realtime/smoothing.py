@@ -95,23 +95,26 @@ class OneEuro:
         """Forget the filter state; the next sample is passed through and starts a new stream."""
         self._x: np.ndarray | None = None  # last output, float64
         self._dx: np.ndarray | None = None  # last smoothed speed, units/s
+        self._tmp: np.ndarray | None = None  # scratch of the same shape: one call allocates only its output
+        self._alpha: np.ndarray | None = None
         self._t: float | None = None  # last timestamp, s
 
     def __call__(self, x: np.ndarray, t: float | None = None) -> np.ndarray:
         """Filter one sample ``x`` (any shape, fixed across calls) taken at time ``t`` seconds."""
         if not self.enabled:
             return x
-        a = np.asarray(x)
-        out_dtype = a.dtype if np.issubdtype(a.dtype, np.floating) else np.dtype(np.float64)
-        xf = a.astype(np.float64, copy=False)
-        if self._x is not None and xf.shape != self._x.shape:
-            raise ValueError(f"expected samples of shape {self._x.shape} (as before), got {xf.shape}; "
+        a = x if isinstance(x, np.ndarray) else np.asarray(x)
+        out_dtype = a.dtype if a.dtype.kind == "f" else np.dtype(np.float64)
+        prev = self._x
+        if prev is not None and a.shape != prev.shape:
+            raise ValueError(f"expected samples of shape {prev.shape} (as before), got {a.shape}; "
                              "call reset() to start a stream of another shape")
-        if not np.isfinite(xf).all():
+        # a NaN or inf anywhere makes the sum non-finite; only then (or on an overflowing sum) look closer
+        if not math.isfinite(a.sum()) and not np.isfinite(a).all():
             self.bad_frames += 1
-            if self._x is None:
+            if prev is None:
                 return a.astype(out_dtype, copy=True)
-            return self._x.astype(out_dtype)
+            return prev.astype(out_dtype)
 
         dt = 1.0 / self.freq
         if t is not None:
@@ -120,13 +123,23 @@ class OneEuro:
                 dt = tf - self._t
             if math.isfinite(tf):
                 self._t = tf
-        if self._x is None or self._dx is None:
-            self._x = xf.copy()
-            self._dx = np.zeros_like(xf)
+        dx, tmp, alpha = self._dx, self._tmp, self._alpha
+        if prev is None or dx is None or tmp is None or alpha is None:
+            self._x = a.astype(np.float64)
+            self._dx, self._tmp, self._alpha = (np.zeros(a.shape) for _ in range(3))
             return self._x.astype(out_dtype)
 
-        dx = (xf - self._x) / dt
-        self._dx = self._dx + _alpha(self.d_cutoff, dt) * (dx - self._dx)
-        cutoff = self.min_cutoff + self.beta * np.abs(self._dx)
-        self._x = self._x + _alpha(cutoff, dt) * (xf - self._x)
-        return self._x.astype(out_dtype)
+        # the update of the module docstring, in place on the state (the same arithmetic as written there)
+        np.subtract(a, prev, out=tmp)  # x - x̂_prev
+        np.multiply(tmp, 1.0 / dt, out=alpha)  # dx (alpha's buffer as scratch)
+        alpha -= dx
+        alpha *= _alpha(self.d_cutoff, dt)
+        dx += alpha  # dx̂ = dx̂_prev + α_d · (dx - dx̂_prev)
+        np.abs(dx, out=alpha)
+        alpha *= self.beta
+        alpha += self.min_cutoff  # cutoff per element, Hz
+        alpha *= 2.0 * math.pi * dt  # r = dt / τ
+        np.divide(alpha, alpha + 1.0, out=alpha)  # α = r / (r + 1)
+        tmp *= alpha
+        prev += tmp  # x̂ = x̂_prev + α · (x - x̂_prev)
+        return prev.astype(out_dtype)

@@ -347,6 +347,8 @@ class _Source:
     def _mono(self, block: np.ndarray) -> np.ndarray:
         """(n, ch) source block → (n,) mono, finite, within [-1, 1]; counts what it changes."""
         x = to_mono(block, self.channel)
+        if not x.size or np.abs(x).max() < 1.0:  # the common case in one pass (a NaN fails the comparison)
+            return x
         finite = np.isfinite(x)
         if not finite.all():
             self.sanitized_samples += int(x.size - np.count_nonzero(finite))

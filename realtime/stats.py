@@ -9,6 +9,7 @@ last few seconds for the once-a-second status. Both take milliseconds.
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 
@@ -22,7 +23,9 @@ class Histogram:
 
     def __init__(self, bin_ms: float = BIN_MS, range_ms: float = RANGE_MS) -> None:
         self.bin_ms = bin_ms
-        self.counts = np.zeros(int(round(range_ms / bin_ms)) + 1, np.int64)  # last bin: overflow
+        n_bins = int(round(range_ms / bin_ms)) + 1  # the last bin: overflow
+        self._counts = array("q", bytes(8 * n_bins))  # a plain array: one add touches no numpy scalar
+        self._last = n_bins - 1
         self.n = 0
         self.max = 0.0
         self.total = 0.0
@@ -31,11 +34,18 @@ class Histogram:
         if not math.isfinite(ms):
             return
         ms = max(0.0, ms)
-        self.counts[min(len(self.counts) - 1, int(ms / self.bin_ms))] += 1
+        self._counts[min(self._last, int(ms / self.bin_ms))] += 1
         self.n += 1
         self.total += ms
         if ms > self.max:
             self.max = ms
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Samples per bin (a read-only int64 view; the last bin is the overflow)."""
+        v = np.frombuffer(self._counts, np.int64)
+        v.flags.writeable = False
+        return v
 
     def add_many(self, ms: np.ndarray) -> None:
         for v in np.asarray(ms, np.float64).ravel():
@@ -47,7 +57,7 @@ class Histogram:
             return math.nan
         rank = max(1, int(math.ceil(q / 100.0 * self.n)))
         i = int(np.searchsorted(np.cumsum(self.counts), rank))
-        if i >= len(self.counts) - 1:
+        if i >= self._last:
             return self.max
         return min(self.max, (i + 1) * self.bin_ms)
 
@@ -65,12 +75,20 @@ class Window:
     """The last ``size`` values (ms), for a live status line and the status message."""
 
     def __init__(self, size: int = 600) -> None:
-        self.buf = np.full(size, np.nan)
+        self._buf = array("d", [math.nan]) * size
+        self.size = size
         self.i = 0
 
     def add(self, ms: float) -> None:
-        self.buf[self.i % len(self.buf)] = ms
+        self._buf[self.i % self.size] = ms
         self.i += 1
+
+    @property
+    def buf(self) -> np.ndarray:
+        """The window's values (a read-only view; NaN where nothing was added yet)."""
+        v = np.frombuffer(self._buf, np.float64)
+        v.flags.writeable = False
+        return v
 
     def percentile(self, q: float) -> float:
         v = self.buf[np.isfinite(self.buf)]

@@ -17,7 +17,6 @@ numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -37,29 +36,53 @@ def out_state(name: str) -> str:
     return OUT_STATE + name[len(IN_STATE):]
 
 
-@dataclass
-class StepOutput:
-    """One call's answers, n frames: posteriors per head (n, C) and joints (n, 75, 3) m, native frame."""
+HEAD_WIDTH = max(L.N_CLASSES.values())  # the widest head (position, 13 classes)
 
-    posteriors: dict[str, np.ndarray]
-    joints: np.ndarray
+
+def side_by_side(posteriors: dict[str, np.ndarray]) -> np.ndarray:
+    """Posteriors per head (n, C) → (n, 4, HEAD_WIDTH) float32, heads in §4 order, padded with -1."""
+    n = len(posteriors[L.HEADS[0]])
+    heads = np.full((n, len(L.HEADS), HEAD_WIDTH), -1.0, np.float32)
+    for j, h in enumerate(L.HEADS):
+        heads[:, j, : L.N_CLASSES[h]] = posteriors[h]
+    return heads
+
+
+class StepOutput:
+    """One call's answers, n frames: posteriors per head (n, C) and joints (n, 75, 3) m, native frame.
+
+    ``heads`` holds the four heads' posteriors side by side, (n, 4, HEAD_WIDTH)
+    padded with -1 (a posterior is never below 0), so that the codes and the
+    confidences of all heads are one reduction each; ``posteriors`` are views
+    of it.
+    """
+
+    def __init__(self, posteriors: dict[str, np.ndarray] | None, joints: np.ndarray,
+                 heads: np.ndarray | None = None) -> None:
+        if heads is None:
+            if posteriors is None:
+                raise ValueError("expected posteriors per head or their side-by-side array")
+            heads = side_by_side(posteriors)
+        self.heads = heads
+        self.joints = joints
+        self._posteriors = posteriors
+
+    @property
+    def posteriors(self) -> dict[str, np.ndarray]:
+        if self._posteriors is None:
+            self._posteriors = {h: self.heads[:, j, : L.N_CLASSES[h]] for j, h in enumerate(L.HEADS)}
+        return self._posteriors
 
     def __len__(self) -> int:
         return len(self.joints)
 
     def codes(self) -> np.ndarray:
         """(n, 4) int8 class codes (argmax per head, DESIGN.md §4)."""
-        out = np.empty((len(self), len(L.HEADS)), np.int8)
-        for j, h in enumerate(L.HEADS):
-            out[:, j] = self.posteriors[h].argmax(-1)
-        return out
+        return self.heads.argmax(-1).astype(np.int8)
 
     def confidence(self) -> np.ndarray:
         """(n, 4) float32: each head's top posterior."""
-        out = np.empty((len(self), len(L.HEADS)), np.float32)
-        for j, h in enumerate(L.HEADS):
-            out[:, j] = self.posteriors[h].max(-1)
-        return out
+        return self.heads.max(-1)
 
 
 class Stepper:
@@ -105,12 +128,15 @@ class Stepper:
         m = self.info.features.n_mels
         self._mel1 = np.zeros((1, 1, m), np.float32)
         self._sets = [{n: np.zeros(shape, np.float32) for n, shape in self._states.items()} for _ in range(2)]
-        self._out1 = {h: np.zeros((1, 1, L.N_CLASSES[h]), np.float32) for h in L.HEADS}
-        self._out1["joints"] = np.zeros((1, 1, S.N_JOINTS, 3), np.float32)
+        self._heads1 = np.full((1, len(L.HEADS), HEAD_WIDTH), -1.0, np.float32)  # heads written in place
+        self._joints1 = np.zeros((1, S.N_JOINTS, 3), np.float32)
+        outs = {h: (self._heads1[0, j, : L.N_CLASSES[h]], [1, 1, L.N_CLASSES[h]])
+                for j, h in enumerate(L.HEADS)}
+        outs["joints"] = (self._joints1, [1, 1, S.N_JOINTS, 3])
 
-        def bind(io, name: str, arr: np.ndarray, output: bool) -> None:
-            (io.bind_output if output else io.bind_input)(name, "cpu", 0, np.float32, list(arr.shape),
-                                                           arr.ctypes.data)
+        def bind(io, name: str, arr: np.ndarray, output: bool, shape: list[int] | None = None) -> None:
+            (io.bind_output if output else io.bind_input)(name, "cpu", 0, np.float32,
+                                                           shape or list(arr.shape), arr.ctypes.data)
 
         self._bindings = []
         for a in range(2):
@@ -119,8 +145,8 @@ class Stepper:
             for n in self._states:
                 bind(io, n, self._sets[a][n], False)
                 bind(io, out_state(n), self._sets[1 - a][n], True)
-            for name, arr in self._out1.items():
-                bind(io, name, arr, True)
+            for name, (arr, shape) in outs.items():
+                bind(io, name, arr, True, shape)
             self._bindings.append(io)
         self._cur = 0  # the state set the next step reads
 
@@ -190,18 +216,16 @@ class Stepper:
                 raise EngineError(f"{self.path}: one-frame step failed ({type(e).__name__}: "
                                   f"{str(e).splitlines()[0][:200]}); expected outputs [1, n, C] per head "
                                   "and joints [1, n, 75, 3] (DESIGN.md §7)") from e
-            o = self._out1
-            joints = o["joints"][0].copy()
-            posteriors = {h: o[h][0].copy() for h in L.HEADS}
+            result = StepOutput(None, self._joints1.copy(), self._heads1.copy())
         else:
             res = self.session.run(self._out_names, {"mel": x[None], **cur})  # heads, joints, states
             n_heads = len(L.HEADS)
             for arr, new in zip(nxt.values(), res[n_heads + 1:], strict=True):
                 arr[...] = new
             joints = res[n_heads][0]
-            posteriors = {h: r[0] for h, r in zip(L.HEADS, res[:n_heads], strict=True)}
             if joints.shape[1:] != (S.N_JOINTS, 3):
                 raise EngineError(f"{self.path}: joints output has shape {joints.shape}, expected (n, 75, 3)")
+            result = StepOutput({h: r[0] for h, r in zip(L.HEADS, res[:n_heads], strict=True)}, joints)
         self._cur = 1 - self._cur
         self.frames_in += len(x)
-        return StepOutput(posteriors, joints)
+        return result

@@ -19,6 +19,9 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     rf = res["realtime_factor"]
     assert 0 < rf["rtf"] < 1 and len(rf["passes"]) == 5
     assert min(rf["passes"]) <= rf["rtf"] <= max(rf["passes"])
+    by = rf["by_receiver"]
+    assert list(by) == ["sleeping", "polling", "none"] and all(len(v["passes"]) == 5 for v in by.values())
+    assert by["sleeping"]["rtf"] == rf["rtf"] and rf["received_datagrams"] >= 5 * 2 * 2000  # 5 passes' frames
     assert res["streams"]["tried"] and res["streams"]["max_realtime_streams"] <= 2
     wf = res["wakeup_floor_ms"]
     assert wf["ticks"] >= 50 and 0 <= wf["p50"] <= wf["p99"] <= wf["max"] and 0 <= wf["late_over_5ms"] <= 1

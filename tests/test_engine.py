@@ -15,7 +15,7 @@ from models.features import FeatureConfig, logmel
 from realtime.engine import Engine
 from realtime.errors import EngineError
 from realtime.record import Recorder
-from realtime.stepper import Stepper
+from realtime.stepper import StepOutput, Stepper
 
 SR, HOP = 24000, 400
 
@@ -84,6 +84,13 @@ def test_stepper_carries_state_across_calls(test_models):
     assert np.max(np.abs(cold - whole.joints)) > 1e-3  # resetting every call loses the context
     assert whole.codes().shape == (len(mel), 4) and whole.codes().dtype == np.int8
     assert np.all((whole.confidence() > 0) & (whole.confidence() <= 1))
+    one_codes = np.concatenate([o.codes() for o in ones])
+    for j, h in enumerate(L.HEADS):  # the side-by-side reductions are each head's own argmax and max
+        assert np.array_equal(whole.codes()[:, j], whole.posteriors[h].argmax(-1))
+        assert np.array_equal(whole.confidence()[:, j], whole.posteriors[h].max(-1))
+        assert np.mean(one_codes[:, j] == whole.codes()[:, j]) > 0.99  # ties within 1e-4 may differ
+    rebuilt = StepOutput(whole.posteriors, whole.joints)  # built from posteriors alone (as offline code does)
+    assert np.array_equal(rebuilt.codes(), whole.codes()) and np.array_equal(rebuilt.heads, whole.heads)
 
 
 def test_stepper_refuses_files_that_are_not_models(tmp_path):

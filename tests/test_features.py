@@ -85,6 +85,14 @@ def test_bad_audio_is_refused(bad, msg):
         logmel(bad)
 
 
+def test_finite_audio_whose_sum_overflows_is_accepted():
+    from models.features import check_audio
+
+    loud = np.full(4, 1e308)  # finite samples (far out of range, yet no NaN); their sum is inf
+    with np.errstate(over="ignore"):
+        assert check_audio(loud).shape == (4,)
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(FeatureError, match="fps"):
         FeatureConfig(fps=7)

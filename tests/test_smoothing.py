@@ -153,3 +153,31 @@ def test_parameters_are_validated(kwargs, word):
     args = {"freq": FPS} | kwargs
     with pytest.raises(ValueError, match=rf"expected {word}.*(positive|>= 0)"):
         OneEuro(**args)
+
+
+def test_the_update_is_the_papers_written_out():
+    """The in-place update equals Algorithm 1 of the paper written out plainly, on jittered timestamps."""
+    rng = np.random.default_rng(3)
+    xs = np.cumsum(rng.normal(0, 0.02, (120, 5, 3)), axis=0)
+    ts = np.cumsum(rng.uniform(0.5, 1.5, 120)) / FPS
+    p = frame_defaults()
+    got = run(OneEuro(FPS, **p), xs, ts)
+
+    def alpha(fc, dt):
+        tau = 1.0 / (2 * np.pi * fc)
+        return 1.0 / (1.0 + tau / dt)
+
+    x_hat, dx_hat, want = xs[0].copy(), np.zeros_like(xs[0]), [xs[0]]
+    for x, t_prev, t in zip(xs[1:], ts[:-1], ts[1:], strict=True):
+        dt = t - t_prev
+        dx_hat = dx_hat + alpha(p["d_cutoff"], dt) * ((x - x_hat) / dt - dx_hat)
+        x_hat = x_hat + alpha(p["min_cutoff"] + p["beta"] * np.abs(dx_hat), dt) * (x - x_hat)
+        want.append(x_hat)
+    np.testing.assert_allclose(got, np.stack(want), rtol=1e-12, atol=1e-15)
+
+
+def test_a_finite_sample_whose_sum_overflows_is_still_good():
+    f = OneEuro(FPS, **frame_defaults())
+    big = np.full((75, 3), 1e307)  # finite, but its sum is inf
+    with np.errstate(over="ignore"):
+        assert np.isfinite(f(big)).all() and np.isfinite(f(big)).all() and f.bad_frames == 0
