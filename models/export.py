@@ -120,8 +120,10 @@ class StreamingStack(nn.Module):
                 h = torch.cat([st[key], h], dim=2)  # (1, C, ctx + n, F)
                 new[key] = h[:, :, -block.conv.context :]
             h = block.act(block.pool(block.bn(block.conv.conv(h))))  # (1, C', n, F')
-        B, C, T, Fq = h.shape
-        feats = h.permute(0, 2, 1, 3).reshape(B, T, C * Fq)
+        # C'·F' from the configuration, not from h.shape: a constant shape is one Reshape in the graph, where
+        # a traced h.shape would be ten nodes computing it on every step
+        width = trunk.lstm.input_size
+        feats = h.permute(0, 2, 1, 3).reshape(1, -1, width)
         y, (hh, cc) = trunk.lstm(feats, (st[f"bf{ti}_h"], st[f"bf{ti}_c"]))
         new[f"bf{ti}_h"], new[f"bf{ti}_c"] = hh, cc
         return y  # (1, n, H)

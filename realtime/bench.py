@@ -210,6 +210,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     with its ``passes``; ``by_receiver`` has every far end's median and passes.
     The receivers run on the other CPUs.
     """
+    from .engine import prepare_for_realtime
     from .sources import FileSource
 
     sleeping = Drain()  # started before pinning: the receiver is another program, on another core
@@ -220,6 +221,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     _pin(sleeping.proc.pid, others)
     outs = [_osc_sink(sleeping.port)]
     eng = _engine(model, [], threads=threads, max_lag_s=None)
+    prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
     audio_s, wall = 0.0, 0.0
     try:
