@@ -3,7 +3,7 @@
     python -m offline_train.train --data DIR --out RUN [--stage bf|motion|both]
         [--form causal|bidirectional] [--preset rt|paper] [--lookahead K]
         [--steps N] [--batch-bf 8] [--batch-motion 32] [--window 128] [--lr 1e-3] [--seed S] [--resume]
-        [--model stack|audio_lstm|single_branch]
+        [--val-every 250] [--select best|last] [--model stack|audio_lstm|single_branch]
 
     torchrun --nproc_per_node=2 -m offline_train.train ...   # DDP: gloo on CPU, nccl on GPU
 
@@ -12,7 +12,14 @@ layout (aud/ …). RUN gets ``bf.pt`` and ``motion.pt`` (config, weights,
 optimiser, step, normalisation stats), ``log.csv``, ``log.json`` and
 ``loss_curve.png``. The motion stage learns from ground-truth one-hots with
 realistic corruption and is validated on the bowing/fingering network's own
-posteriors when ``bf.pt`` exists in RUN.
+posteriors when ``bf.pt`` exists in RUN (computed once per stage: the
+bowing/fingering network does not change while the motion network trains).
+
+Every ``--val-every`` steps each stage is validated; ``--select best``
+(default) keeps the checkpoint of the lowest validation loss as ``STAGE.pt``
+(early stopping in effect: what evaluation, export and the motion stage read)
+and the newest state as ``STAGE.last.pt`` for ``--resume``; ``--select last``
+delivers the final step's.
 
 ``--model`` picks what is trained: ``stack`` (default) the two networks
 above; a baseline of :mod:`models.baselines` (``audio_lstm``,
@@ -60,6 +67,8 @@ WINDOW = 128  # frames per training window
 DISPLACEMENT_WEIGHT = 0.3  # λ in L1(joints) + λ·L1(frame-to-frame displacement)
 STEPS = 3000
 VAL_EVERY = 250
+LAST_SUFFIX = ".last.pt"  # beside STAGE.pt under --select best: the newest state, which --resume continues
+SELECT = ("best", "last")
 GRAD_CLIP = 5.0
 
 
@@ -149,7 +158,12 @@ def motion_inputs(mel: np.ndarray, lab: np.ndarray, jts: np.ndarray, k: int):
 
 @torch.no_grad()
 def validate(stage: str, model: nn.Module, takes: list[Take], stats: Stats, cfg: NetConfig, device,
-             bf: nn.Module | None = None) -> dict[str, float]:
+             bf: nn.Module | None = None, cache: dict[int, torch.Tensor] | None = None,
+             gt_onehot: bool = True) -> dict[str, float]:
+    """Validation loss and metrics of a stage. ``cache``: the fixed ``bf``'s estimates per take (by position
+    in ``takes``), filled on the first call and reused, as they do not change during the motion stage.
+    ``gt_onehot``: also the motion network's error on ground-truth one-hots (a diagnostic beside the
+    loss, which is on ``bf``'s estimates when there is a ``bf``; always computed without one)."""
     model.eval()
     if stage == "bf":
         correct = {h: 0 for h in L.HEADS}
@@ -165,33 +179,44 @@ def validate(stage: str, model: nn.Module, takes: list[Take], stats: Stats, cfg:
             total += len(t) - k
         return {"val_loss": loss / total, **{f"acc_{h}": correct[h] / total for h in L.HEADS}}
     errs_gt, errs_est, n = 0.0, 0.0, 0
-    for t in takes:
+    for i, t in enumerate(takes):
         mel = torch.as_tensor(stats.norm_mel(t.mel))[None].to(device)
         k = cfg.lookahead
         gt = L.to_onehot(t.labels)
         if k:  # the ground truth as the stack would deliver it: k frames late
             gt = np.concatenate([np.repeat(gt[:1], k, 0), gt[:-k]])
-        pred = model(torch.as_tensor(gt)[None].to(device), mel)[0].cpu().numpy()
-        errs_gt += float(np.abs(align_lookahead(pred, k) - t.joints).mean()) * len(t) * t.scale
+        if gt_onehot or bf is None:
+            pred = model(torch.as_tensor(gt)[None].to(device), mel)[0].cpu().numpy()
+            errs_gt += float(np.abs(align_lookahead(pred, k) - t.joints).mean()) * len(t) * t.scale
         if bf is not None:
-            est = torch.as_tensor(posteriors(bf, t.mel, stats, device, k, aligned=False))[None].to(device)
+            est = None if cache is None else cache.get(i)
+            if est is None:
+                est = torch.as_tensor(posteriors(bf, t.mel, stats, device, k, aligned=False))[None].to(device)
+                if cache is not None:
+                    cache[i] = est
             pred = model(est, mel)[0].cpu().numpy()
             errs_est += float(np.abs(align_lookahead(pred, k) - t.joints).mean()) * len(t) * t.scale
         n += len(t)
-    out = {"val_l1_mm_gt_onehot": 1000 * errs_gt / n}
+    out = {"val_l1_mm_gt_onehot": 1000 * errs_gt / n} if gt_onehot or bf is None else {}
     if bf is not None:
         out["val_l1_mm_estimated"] = 1000 * errs_est / n
-    out["val_loss"] = out.get("val_l1_mm_estimated", out["val_l1_mm_gt_onehot"]) / 1000
+    out["val_loss"] = out["val_l1_mm_estimated" if bf is not None else "val_l1_mm_gt_onehot"] / 1000
     return out
 
 
-def estimator_error_rates(run: Path, log_rows: list[dict] | None = None) -> tuple[float, ...]:
+def estimator_error_rates(run: Path, log_rows: list[dict] | None = None,
+                          bf_checkpoint: dict | None = None) -> tuple[float, ...]:
     """Frame error rate per head of the run's bowing/fingering network on validation.
 
-    The motion stage corrupts its ground-truth one-hots to this rate. From this
-    process's log (both stages in one call) or else the run's ``log.csv``;
-    without a validated bf stage: :data:`DEFAULT_ERROR_RATES`.
+    The motion stage corrupts its ground-truth one-hots to this rate. From the
+    validation stored in the bf checkpoint (that of the network the run
+    delivers), else this process's log (both stages in one call) or the run's
+    ``log.csv`` (the newest validation); without a validated bf stage:
+    :data:`DEFAULT_ERROR_RATES`.
     """
+    val = (bf_checkpoint or {}).get("val") or {}
+    if all(f"acc_{h}" in val for h in L.HEADS):
+        return tuple(1.0 - float(val[f"acc_{h}"]) for h in L.HEADS)
     rows = [r for r in log_rows or [] if r.get("stage") == "bf" and r.get("acc_bow") not in (None, "")]
     if not rows and (run / "log.csv").exists():
         with open(run / "log.csv") as f:
@@ -280,10 +305,13 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
     kind = getattr(a, "model", STACK)
     model = build_model(stage, cfg, stats, device, kind)
     opt = torch.optim.Adam(model.parameters(), lr=a.lr)
-    ck_path = run / f"{stage}.pt"
-    step = 0
-    if a.resume and ck_path.exists():
-        ck = load_checkpoint(ck_path, stage, cfg, map_location=device)
+    ck_path, last_path = run / f"{stage}.pt", run / f"{stage}{LAST_SUFFIX}"
+    select = getattr(a, "select", "best")
+    step, best = 0, math.inf
+    resume_from = last_path if last_path.exists() else ck_path
+    if a.resume and resume_from.exists():
+        ck = load_checkpoint(resume_from, stage, cfg, map_location=device)
+        best = float(ck.get("best_val_loss", math.inf))
         if ck.get("model_kind", STACK) != kind:
             raise TrainError(f"{ck_path}: a {ck.get('model_kind', STACK)!r} checkpoint, --model is {kind!r}")
         model.load_state_dict(ck["model"])
@@ -300,12 +328,14 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         bf.load_state_dict(ckb["model"])
     batch = a.batch_bf if stage == "bf" else a.batch_motion
     weights = take_weights(train, getattr(a, "balance", "length"))
-    rates = estimator_error_rates(run, log_rows) if stage == "motion" else DEFAULT_ERROR_RATES
+    rates = estimator_error_rates(run, log_rows, ckb if bf is not None else None) if stage == "motion" \
+        else DEFAULT_ERROR_RATES
     if stage == "motion" and rank == 0:
         print("train: motion one-hots corrupted to frame error rates "
               + ", ".join(f"{h} {r:.2f}" for h, r in zip(L.HEADS, rates, strict=True)), file=sys.stderr)
     k = cfg.lookahead
     steps, schedule = stage_steps(a, stage), stage_schedule(a, stage)
+    val_cache: dict[int, torch.Tensor] = {}
     bar = tqdm(total=steps, initial=step, desc=f"{stage} ({cfg.form})", disable=rank != 0, file=sys.stderr,
                dynamic_ncols=True)
     t0 = time.perf_counter()
@@ -335,11 +365,20 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
         row = {"stage": stage, "step": step, "train_loss": loss_value, "time_s": time.perf_counter() - t0}
         if step % a.val_every == 0 or step == steps:
             if rank == 0:
-                row.update(validate(stage, model, val, stats, cfg, device, bf))
-                save_checkpoint(ck_path, stage, model, opt, step, cfg, stats,
-                                {"train_seconds": time.perf_counter() - t0, "model_kind": kind})
+                metrics = validate(stage, model, val, stats, cfg, device, bf, val_cache,
+                                   gt_onehot=step == steps)
+                row.update(metrics)
+                better = metrics["val_loss"] < best
+                best = min(best, metrics["val_loss"])
+                extra = {"train_seconds": time.perf_counter() - t0, "model_kind": kind, "val": metrics,
+                         "best_val_loss": best}
+                if select == "last" or better:  # the checkpoint the run delivers
+                    save_checkpoint(ck_path, stage, model, opt, step, cfg, stats, extra)
+                if select == "best":  # and the newest state, to resume from
+                    save_checkpoint(last_path, stage, model, opt, step, cfg, stats, extra)
                 bar.write(f"{stage} step {step}: " + ", ".join(
-                    f"{kk}={v:.4f}" for kk, v in row.items() if kk.startswith(("val", "acc"))))
+                    f"{kk}={v:.4f}" for kk, v in row.items() if kk.startswith(("val", "acc")))
+                    + (" (kept)" if select == "best" and better else ""))
         if rank == 0 and (step % 10 == 0 or "val_loss" in row):
             log_rows.append(row)
     bar.close()
@@ -372,6 +411,9 @@ def parse_args(argv=None):
     ap.add_argument("--bf-lr-schedule", choices=("constant", "cosine"), default=None,
                     help="schedule of the bowing/fingering stage (default --lr-schedule)")
     ap.add_argument("--val-every", type=int, default=VAL_EVERY)
+    ap.add_argument("--select", choices=SELECT, default="best",
+                    help="the checkpoint a stage delivers (STAGE.pt): the validation with the lowest loss, "
+                         f"or the last (with best, the newest state is kept as STAGE{LAST_SUFFIX} to resume)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads per process")
     ap.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
@@ -429,9 +471,13 @@ def main(argv=None) -> int:
             w = csv.DictWriter(f, keys)
             w.writeheader()
             w.writerows(rows)
-        last = {s: [r for r in rows if r["stage"] == s and r.get("val_loss") not in (None, "")][-1:]
-                for s in stages}
-        summary = {"final": last, "config": cfg.to_dict(), "model": a.model}
+        validated = {s: [r for r in rows if r["stage"] == s and r.get("val_loss") not in (None, "")]
+                     for s in stages}
+        last = {s: v[-1:] for s, v in validated.items()}
+        kept = {s: [min(v, key=lambda r: float(r["val_loss"]))] if v and a.select == "best" else v[-1:]
+                for s, v in validated.items()}
+        summary = {"final": last, "selected": kept, "select": a.select, "config": cfg.to_dict(),
+                   "model": a.model}
         (run / "log.json").write_text(json.dumps(summary, indent=2, default=str))
         for r in rows:
             r["step"] = int(r["step"])

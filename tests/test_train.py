@@ -81,7 +81,13 @@ def test_a_few_steps_lower_the_loss(tiny, tmp_path):
     summary = json.loads((run / "log.json").read_text())
     assert summary["final"]["motion"][0]["val_l1_mm_estimated"] > 0
     ck = TR.load_checkpoint(run / "bf.pt", "bf")
-    assert ck["config_obj"] == preset("rt", "causal") and ck["step"] == 60
+    val = [(int(r["step"]), float(r["val_loss"])) for r in rows if r["stage"] == "bf" and r.get("val_loss")]
+    assert [v[0] for v in val] == [30, 60]
+    best_step = min(val, key=lambda v: v[1])[0]
+    assert ck["config_obj"] == preset("rt", "causal") and ck["step"] == best_step  # the best is delivered
+    assert int(summary["selected"]["bf"][0]["step"]) == best_step and summary["select"] == "best"
+    assert TR.load_checkpoint(run / "bf.last.pt", "bf")["step"] == 60  # and the newest kept to resume
+    assert TR.estimator_error_rates(run, None, ck) == tuple(1 - ck["val"][f"acc_{h}"] for h in L.HEADS)
     Stats.from_dict(ck["stats"])
     with pytest.raises(TR.TrainError, match="different config"):
         TR.load_checkpoint(run / "bf.pt", "bf", preset("rt", "bidirectional"))
@@ -90,7 +96,15 @@ def test_a_few_steps_lower_the_loss(tiny, tmp_path):
     # resume continues from the stored step
     rc = TR.main(["--data", str(tiny), "--out", str(run), "--steps", "70", "--val-every", "70",
                   "--window", "64", "--batch-motion", "8", "--resume", "--stage", "bf"])
-    assert rc == 0 and torch.load(run / "bf.pt", weights_only=False)["step"] == 70
+    assert rc == 0 and torch.load(run / "bf.last.pt", weights_only=False)["step"] == 70
+    assert torch.load(run / "bf.pt", weights_only=False)["step"] in (best_step, 70)
+
+
+def test_select_last_delivers_the_final_step(tiny, tmp_path):
+    run = tmp_path / "run"
+    assert TR.main(["--data", str(tiny), "--out", str(run), "--steps", "6", "--val-every", "3", "--window",
+                    "32", "--stage", "bf", "--select", "last"]) == 0
+    assert TR.load_checkpoint(run / "bf.pt", "bf")["step"] == 6 and not (run / "bf.last.pt").exists()
 
 
 def test_cosine_schedule_decays_the_learning_rate(tiny, tmp_path):
