@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import threading
 import time
@@ -19,6 +20,7 @@ from pathlib import Path
 from models import labels as L
 from models import skeleton as S
 
+from .engine import MAX_LAG_S
 from .errors import EngineError
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
@@ -52,6 +54,20 @@ def _add_output(p: argparse.ArgumentParser) -> None:
                    help=f"also serve the live browser view (default {DEFAULT_HTTP})")
     p.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
                    help="stop after this much wall-clock time (e.g. a timed test of a looped replay)")
+    p.add_argument("--max-lag", type=_max_lag, default=MAX_LAG_S, metavar="SECONDS",
+                   help=f"skip audio handed over longer ago than this to catch up, counting its frames as "
+                        f"dropped (default {MAX_LAG_S:g}; 'inf': never skip, every frame answered however "
+                        "late)")
+
+
+def _max_lag(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 (or inf), got {text!r}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -312,7 +328,7 @@ def cmd_replay(a) -> int:
                             channel=a.channel, monitor=a.monitor)
     except SourceError as e:
         raise EngineError(str(e)) from e
-    return serve(a, source, max_lag_s=None if a.fast else 0.25, flush=not a.loop)
+    return serve(a, source, max_lag_s=None if a.fast else a.max_lag, flush=not a.loop)
 
 
 def cmd_run(a) -> int:
@@ -325,7 +341,7 @@ def cmd_run(a) -> int:
         source = LiveSource(device=device, channel=a.channel, samplerate=a.samplerate, blocksize=a.blocksize)
     except SourceError as e:
         raise EngineError(str(e)) from e
-    return serve(a, source, max_lag_s=0.25, flush=False)
+    return serve(a, source, max_lag_s=a.max_lag, flush=False)
 
 
 def cmd_infer(a) -> int:

@@ -38,6 +38,7 @@ from .stats import Histogram, Window
 from .stepper import Stepper
 
 STATUS_PERIOD_S = 1.0
+MAX_LAG_S = 0.25  # s, the default age after which a chunk is skipped (the engine answers the newest audio)
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
 STRING, NONE_STRING = L.HEADS.index("string"), len(L.CLASSES["string"]) - 1
@@ -123,7 +124,8 @@ class Engine:
 
     def __init__(self, stepper: Stepper, sinks: Iterable[Sink] = (), *, rate: float | None = None,
                  height_m: float | None = None, smoother: OneEuro | None = None,
-                 max_lag_s: float | None = 0.25, on_status: Callable[[Engine], None] | None = None) -> None:
+                 max_lag_s: float | None = MAX_LAG_S,
+                 on_status: Callable[[Engine], None] | None = None) -> None:
         self.stepper = stepper
         self.fps = stepper.fps
         self.sinks = list(sinks)

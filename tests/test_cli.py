@@ -296,3 +296,13 @@ def test_a_looped_replay_stops_after_the_given_time(test_models, tone, tmp_path,
     assert 80 <= st["frames"] <= 92 and st["dropped"] == 0  # 1.5 s at 60 fps
     rc, text = _main(capsys, "replay", tone, "--stop-after", "0", "--model", test_models[0])
     assert rc == 2 and "--stop-after" in text
+
+
+def test_max_lag_is_checked_and_passed_on(capsys):
+    ap = cli.build_parser()
+    assert ap.parse_args(["run"]).max_lag == 0.25 and ap.parse_args(["replay", "x.wav"]).max_lag == 0.25
+    assert ap.parse_args(["replay", "x.wav", "--max-lag", "inf"]).max_lag == float("inf")
+    for bad in ("0", "-1", "soon", "nan"):
+        with pytest.raises(SystemExit):
+            ap.parse_args(["replay", "x.wav", "--max-lag", bad])
+        assert "expected a number of seconds > 0 (or inf)" in capsys.readouterr().err
