@@ -7,7 +7,9 @@ Runs (all ``rt`` preset, the same steps — the bowing/fingering stage
 — every source an equal share of the training windows): the causal stack (look-ahead 0, the
 engine's model), the bidirectional reference, the audio-only LSTM and
 single-branch baselines, and causal stacks with look-ahead 1, 2 and 4 for the
-latency/accuracy sweep. Then ``offline_train.export`` of the causal run, as
+latency/accuracy sweep; the bidirectional reference is the checkpoint of its
+lowest validation loss (:data:`REFERENCE`), the others their final step.
+Then ``offline_train.export`` of the causal run, as
 float32 (``default-fp32.onnx``, equal to the torch model) and with int8
 weights (``default.onnx``, the engine's default: 4× smaller, about twice as
 fast a step), and ``offline_train.evaluate`` on the test split (all sources,
@@ -30,14 +32,19 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 #: (name, extra train arguments); the order is the order of work
+#: the bidirectional reference keeps its best validated checkpoint (validated every 500 steps; its motion
+#: stage overfits within 1000), so the causal model is measured against the reference at its best; the
+#: other runs deliver their final step
+REFERENCE = ("--val-every", "500", "--select", "best")
+FINAL = ("--select", "last")
 RUNS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("causal", ("--form", "causal", "--lookahead", "0")),
-    ("bidirectional", ("--form", "bidirectional")),
-    ("audio_lstm", ("--form", "causal", "--model", "audio_lstm")),
-    ("single_branch", ("--form", "causal", "--model", "single_branch")),
-    ("la1", ("--form", "causal", "--lookahead", "1")),
-    ("la2", ("--form", "causal", "--lookahead", "2")),
-    ("la4", ("--form", "causal", "--lookahead", "4")),
+    ("causal", ("--form", "causal", "--lookahead", "0", *FINAL)),
+    ("bidirectional", ("--form", "bidirectional", *REFERENCE)),
+    ("audio_lstm", ("--form", "causal", "--model", "audio_lstm", *FINAL)),
+    ("single_branch", ("--form", "causal", "--model", "single_branch", *FINAL)),
+    ("la1", ("--form", "causal", "--lookahead", "1", *FINAL)),
+    ("la2", ("--form", "causal", "--lookahead", "2", *FINAL)),
+    ("la4", ("--form", "causal", "--lookahead", "4", *FINAL)),
 )
 
 #: the bow-direction head's loss weight: bow direction is the weakest head (its cues, the dynamics
