@@ -32,9 +32,9 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 #: (name, extra train arguments); the order is the order of work
-#: the bidirectional reference keeps its best validated checkpoint (validated every 500 steps; its motion
-#: stage overfits within 1000), so the causal model is measured against the reference at its best; the
-#: other runs deliver their final step
+#: the bidirectional reference keeps its best validated checkpoint (validated every 500 steps: its motion
+#: stage was best at 500 and 6 % worse at 3000), so the causal model is measured against the reference at
+#: its best; the other runs deliver their final step
 REFERENCE = ("--val-every", "500", "--select", "best")
 FINAL = ("--select", "last")
 RUNS: tuple[tuple[str, tuple[str, ...]], ...] = (
