@@ -31,7 +31,10 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
    media-time delay from each true bow change and note onset to the first
    streamed frame that shows it (within 0.5 s; a bow change the stream
    already showed the frame before is counted apart, not as 0 ms), to which
-   the engine's end-to-end latency adds.
+   the engine's end-to-end latency adds; and the other side, how many bow
+   changes and note events the stream sent (and how many note events fell
+   within 0.1 s of a true onset), since a stream that changes its labels on
+   every frame would "detect" every change.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ DEMO = Path(__file__).resolve().parent / "demo"
 DEMO_AUDIO = DEMO / "demo.ogg"
 DEMO_TRUTH = DEMO / "demo_truth.npz"
 RESPONSE_WINDOW_S = 0.5
+NEAR_ONSET_S = 0.1  # s, a sent note event this close to a true onset counts as near one
 STARTUP_TIMEOUT_S = 120.0  # s, the concurrent-streams bench waits this long for its processes to load
 
 
@@ -380,12 +384,20 @@ def response_latency(model: Path) -> dict:
         if len(hit):
             delays_on.append(1000 * hit[0] / fps)
 
+    # the other side: how many note events the stream sent, and how many of them came near a true onset
+    sent = np.nonzero(got["onset"][:T])[0]
+    near = int(round(NEAR_ONSET_S * fps))
+    true_on = np.array([f for f in onset_frames if f < T])
+    n_near = int(sum(np.min(np.abs(true_on - f)) <= near for f in sent)) if len(true_on) else 0
+
     def summ(d, n):
         return {"events": n, "detected": len(d), "median_ms": float(np.median(d)) if d else None,
                 "p90_ms": float(np.percentile(d, 90)) if d else None}
 
-    return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already},
-            "note_onset": summ(delays_on, len(onset_frames)),
+    bow_sent = int(np.sum((bow_got[1:] != bow_got[:-1]) & (bow_got[1:] != none_bow)))
+    return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already, "changes_sent": bow_sent},
+            "note_onset": {**summ(delays_on, len(onset_frames)), "events_sent": int(len(sent)),
+                           "sent_near_a_true_onset": n_near, "near_s": NEAR_ONSET_S},
             "window_s": RESPONSE_WINDOW_S, "lookahead_frames": eng.stepper.lookahead}
 
 
@@ -508,8 +520,10 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
         fmt = lambda v: "—" if v is None else f"{v:.0f}"  # noqa: E731
         log(f"bench: response to a bow change: median {fmt(rb['median_ms'])} ms media time "
             f"({rb['detected']}/{rb['events']} seen within {RESPONSE_WINDOW_S} s, "
-            f"{rb['shown_before']} shown before they came); to a note onset: "
-            f"median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']})")
+            f"{rb['shown_before']} shown before they came; {rb['changes_sent']} bow changes streamed); "
+            f"to a note onset: median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']}; "
+            f"{ro['events_sent']} note events sent, {ro['sent_near_a_true_onset']} of them within "
+            f"{NEAR_ONSET_S:g} s of a true onset)")
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     log(f"bench: {out / 'bench.json'}" + (f", {png}" if "histogram_png" in res else ""))
     return res

@@ -27,6 +27,9 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     assert wf["ticks"] >= 50 and 0 <= wf["p50"] <= wf["p99"] <= wf["max"] and 0 <= wf["late_over_5ms"] <= 1
     for ev in ("bow_change", "note_onset"):
         assert res["response"][ev]["events"] > 0
+    on = res["response"]["note_onset"]
+    assert 0 <= on["sent_near_a_true_onset"] <= on["events_sent"]
+    assert res["response"]["bow_change"]["changes_sent"] >= 0
     assert (out / "latency_histogram.png").stat().st_size > 5000
     for line in ("step cost", "replay latency", "real-time factor", "streams", "floor", "response"):
         assert line in text
