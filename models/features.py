@@ -133,6 +133,12 @@ def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     return np.log(mel).astype(np.float32)
 
 
+def all_finite(a: np.ndarray) -> bool:
+    """No NaN or inf in ``a``: one sum in the common case (a NaN or inf makes it non-finite), the exact
+    element check only when the sum is not finite (it may also just have overflowed)."""
+    return math.isfinite(a.sum()) or bool(np.isfinite(a).all())
+
+
 def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
     """Validate a mono signal and return it as float64 (N,).
 
@@ -144,8 +150,7 @@ def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
     if a.dtype.kind != "f":
         raise FeatureError(f"{what}: expected float samples in [-1, 1], got dtype {a.dtype}")
     a = a.astype(np.float64, copy=False)
-    # a NaN or inf makes the sum non-finite; only a non-finite sum (or an overflowing one) needs a closer look
-    if not math.isfinite(a.sum()) and not np.all(np.isfinite(a)):
+    if not all_finite(a):
         raise FeatureError(f"{what}: contains NaN or infinite samples")
     return a
 

@@ -69,6 +69,7 @@ STEPS = 3000
 VAL_EVERY = 250
 LAST_SUFFIX = ".last.pt"  # beside STAGE.pt under --select best: the newest state, which --resume continues
 SELECT = ("best", "last")
+SCHEDULES = ("constant", "cosine")  # --lr-schedule, --bf-lr-schedule
 GRAD_CLIP = 5.0
 
 
@@ -308,12 +309,13 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
     ck_path, last_path = run / f"{stage}.pt", run / f"{stage}{LAST_SUFFIX}"
     select = getattr(a, "select", "best")
     step, best = 0, math.inf
-    resume_from = last_path if last_path.exists() else ck_path
+    resume_from = last_path if select == "best" and last_path.exists() else ck_path
     if a.resume and resume_from.exists():
         ck = load_checkpoint(resume_from, stage, cfg, map_location=device)
         best = float(ck.get("best_val_loss", math.inf))
         if ck.get("model_kind", STACK) != kind:
-            raise TrainError(f"{ck_path}: a {ck.get('model_kind', STACK)!r} checkpoint, --model is {kind!r}")
+            raise TrainError(f"{resume_from}: a {ck.get('model_kind', STACK)!r} checkpoint, --model is "
+                             f"{kind!r}")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step = int(ck["step"])
@@ -321,15 +323,14 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
     ddp = model
     if world > 1:
         ddp = nn.parallel.DistributedDataParallel(model)
-    bf = None
+    bf, ckb = None, None
     if stage == "motion" and (run / "bf.pt").exists():
         ckb = load_checkpoint(run / "bf.pt", "bf", cfg, map_location=device)
         bf = BowingFingeringNet(cfg).to(device)
         bf.load_state_dict(ckb["model"])
     batch = a.batch_bf if stage == "bf" else a.batch_motion
     weights = take_weights(train, getattr(a, "balance", "length"))
-    rates = estimator_error_rates(run, log_rows, ckb if bf is not None else None) if stage == "motion" \
-        else DEFAULT_ERROR_RATES
+    rates = estimator_error_rates(run, log_rows, ckb) if stage == "motion" else DEFAULT_ERROR_RATES
     if stage == "motion" and rank == 0:
         print("train: motion one-hots corrupted to frame error rates "
               + ", ".join(f"{h} {r:.2f}" for h, r in zip(L.HEADS, rates, strict=True)), file=sys.stderr)
@@ -403,12 +404,12 @@ def parse_args(argv=None):
     ap.add_argument("--bow-weight", type=float, default=1.0,
                     help="weight of the bow-direction head in the bowing/fingering loss (others 1)")
     ap.add_argument("--lr", type=float, default=LR)
-    ap.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+    ap.add_argument("--lr-schedule", choices=SCHEDULES, default="constant",
                     help=f"constant --lr (the paper's), or a cosine decay to {COSINE_FLOOR:g} of it over the "
                          "stage's steps")
     ap.add_argument("--bf-steps", type=int, default=None,
                     help="steps of the bowing/fingering stage (default --steps)")
-    ap.add_argument("--bf-lr-schedule", choices=("constant", "cosine"), default=None,
+    ap.add_argument("--bf-lr-schedule", choices=SCHEDULES, default=None,
                     help="schedule of the bowing/fingering stage (default --lr-schedule)")
     ap.add_argument("--val-every", type=int, default=VAL_EVERY)
     ap.add_argument("--select", choices=SELECT, default="best",

@@ -223,7 +223,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     pinned = bool(old) and os.sched_getaffinity(0) == {min(old)}
     others = old - {min(old)} if len(old) > 1 else old
     _pin(sleeping.proc.pid, others)
-    outs = [_osc_sink(sleeping.port)]
+    sleeping_out, sleeping_sink = _osc_sink(sleeping.port)
     eng = _engine(model, [], threads=threads, max_lag_s=None)
     prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
@@ -231,11 +231,13 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     try:
         for _ in range(repeats):
             for receiver in RTF_RECEIVERS:
-                polling = Drain(polling=True) if receiver == "polling" else None
-                if polling is not None:
+                polling = polling_out = None
+                eng.sinks = [sleeping_sink] if receiver == "sleeping" else []
+                if receiver == "polling":
+                    polling = Drain(polling=True)
                     _pin(polling.proc.pid, others)
-                    outs.append(_osc_sink(polling.port))
-                eng.sinks = [] if receiver == "none" else [outs[-1][1] if polling else outs[0][1]]
+                    polling_out, polling_sink = _osc_sink(polling.port)
+                    eng.sinks = [polling_sink]
                 eng.reset()  # a few seconds first: the far end and the machine settle to this pass
                 warm = FileSource(DEMO_AUDIO, paced=False, duration=RTF_WARM_UP_S)
                 eng.run(warm.chunks())
@@ -246,8 +248,8 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                 eng.run(src.chunks(), flush=True)
                 took = time.perf_counter() - t0
                 src.close()
-                if polling is not None:
-                    outs.pop()[0].close()
+                if polling is not None and polling_out is not None:
+                    polling_out.close()
                     polling.close()
                 audio = eng.stats.frames / eng.fps
                 passes[receiver].append(took / audio)
@@ -255,8 +257,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                     wall += took
                     audio_s += audio
     finally:
-        for o, _ in outs:
-            o.close()
+        sleeping_out.close()
         sleeping.close()
         if pinned:
             _pin(0, old)

@@ -31,11 +31,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models import labels as L
-from models.features import StreamingLogMel
+from models.features import StreamingLogMel, all_finite
 
 from .smoothing import OneEuro
 from .stats import Histogram, Window
-from .stepper import Stepper
+from .stepper import Stepper, head_views
 
 STATUS_PERIOD_S = 1.0
 MAX_LAG_S = 0.25  # s, the default age after which a chunk is skipped (the engine answers the newest audio)
@@ -80,7 +80,7 @@ class Frame:
     @property
     def posteriors(self) -> dict[str, np.ndarray]:
         """Each head's posteriors (C,), by head name."""
-        return {h: self.heads[j, : L.N_CLASSES[h]] for j, h in enumerate(L.HEADS)}
+        return head_views(self.heads)
 
 
 Sink = Callable[[Frame], None]
@@ -191,8 +191,7 @@ class Engine:
             if self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s:
                 self._skip(len(samples))
             elif len(samples):
-                # sources clean samples; this guards against any that do not (a NaN or inf makes the sum so)
-                if not math.isfinite(samples.sum()) and not np.isfinite(samples).all():
+                if not all_finite(samples):  # sources clean samples; this guards against any that do not
                     samples = np.where(np.isfinite(samples), samples, 0.0)
                 frames = self.features.push(samples)
                 if len(frames):

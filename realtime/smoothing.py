@@ -30,6 +30,8 @@ import math
 
 import numpy as np
 
+from models.features import all_finite
+
 # defaults for (75, 3) joints in metres; derivation in the module docstring
 JOINT_MIN_CUTOFF_HZ = 1.5  # cutoff of a still joint, Hz
 JOINT_BETA = 5.0  # cutoff increase per m/s of speed, Hz·s/m
@@ -109,8 +111,7 @@ class OneEuro:
         if prev is not None and a.shape != prev.shape:
             raise ValueError(f"expected samples of shape {prev.shape} (as before), got {a.shape}; "
                              "call reset() to start a stream of another shape")
-        # a NaN or inf anywhere makes the sum non-finite; only then (or on an overflowing sum) look closer
-        if not math.isfinite(a.sum()) and not np.isfinite(a).all():
+        if not all_finite(a):
             self.bad_frames += 1
             if prev is None:
                 return a.astype(out_dtype, copy=True)

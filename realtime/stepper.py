@@ -48,6 +48,11 @@ def side_by_side(posteriors: dict[str, np.ndarray]) -> np.ndarray:
     return heads
 
 
+def head_views(heads: np.ndarray) -> dict[str, np.ndarray]:
+    """Each head's posteriors as views of side-by-side ``heads`` (..., 4, HEAD_WIDTH) → (..., C) by name."""
+    return {h: heads[..., j, : L.N_CLASSES[h]] for j, h in enumerate(L.HEADS)}
+
+
 class StepOutput:
     """One call's answers, n frames: posteriors per head (n, C) and joints (n, 75, 3) m, native frame.
 
@@ -70,7 +75,7 @@ class StepOutput:
     @property
     def posteriors(self) -> dict[str, np.ndarray]:
         if self._posteriors is None:
-            self._posteriors = {h: self.heads[:, j, : L.N_CLASSES[h]] for j, h in enumerate(L.HEADS)}
+            self._posteriors = head_views(self.heads)
         return self._posteriors
 
     def __len__(self) -> int:
