@@ -56,8 +56,9 @@ def _add_output(p: argparse.ArgumentParser) -> None:
                    help="stop after this much wall-clock time (e.g. a timed test of a looped replay)")
     p.add_argument("--max-lag", type=_max_lag, default=MAX_LAG_S, metavar="SECONDS",
                    help=f"skip audio handed over longer ago than this to catch up, counting its frames as "
-                        f"dropped (default {MAX_LAG_S:g}; 'inf': never skip, every frame answered however "
-                        "late)")
+                        f"dropped, unless the whole backlog takes under a frame to answer (after a pause of "
+                        f"the machine; counted as caught up) (default {MAX_LAG_S:g}; 'inf': never skip, "
+                        "every frame answered however late)")
 
 
 def _max_lag(text: str) -> float:
@@ -263,7 +264,8 @@ def report(engine, a, source=None, osc=None) -> dict:
     if not getattr(a, "quiet", False):
         lat = st["latency_ms"]
         fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
-        print(f"syncviolin: {st['frames']} frames, {st['dropped']} dropped, latency p50 {fmt(lat['p50'])} "
+        print(f"syncviolin: {st['frames']} frames, {st['dropped']} dropped, {st['caught_up']} caught up, "
+              f"latency p50 {fmt(lat['p50'])} "
               f"p99 {fmt(lat['p99'])} max {fmt(lat['max'])} ms, problems: {st['chunk_errors']} chunk, "
               f"{st['sink_errors']} sink, {st['source_overflows']} overflow", file=sys.stderr)
         if st.get("source_error"):

@@ -14,8 +14,15 @@ recorder, the viewer) and the latency books (DESIGN.md §10):
 
 Falling behind: a chunk handed over more than ``max_lag_s`` ago is skipped
 unprocessed (its frames are counted as dropped and frame numbers jump), so
-the engine always answers the newest audio. A chunk that fails (bad samples,
-a runtime error) is counted and reported; the loop goes on.
+the engine always answers the newest audio — unless the whole backlog can be
+answered within :data:`CATCH_UP_FRAMES` frame periods at the engine's recent
+pace (the median compute time per second of audio of the last
+:data:`LOAD_WINDOW` chunks). That is the case after a pause of the machine:
+the engine is fast but everything waited, and answering the backlog costs a
+few milliseconds, where skipping it would lose frames for nothing. Those
+frames are counted as ``caught_up`` (their latency counts as it was). A chunk
+that fails (bad samples, a runtime error) is counted and reported; the loop
+goes on.
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ from .stepper import Stepper, head_views
 
 STATUS_PERIOD_S = 1.0
 MAX_LAG_S = 0.25  # s, the default age after which a chunk is skipped (the engine answers the newest audio)
+CATCH_UP_FRAMES = 1.0  # a stale backlog is still answered when that takes at most this many frame periods
+LOAD_WINDOW = 64  # chunks whose compute time per audio second give the engine's recent pace
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
 STRING, NONE_STRING = L.HEADS.index("string"), len(L.CLASSES["string"]) - 1
@@ -91,6 +100,7 @@ class EngineStats:
     frames: int = 0  # frames answered
     sent: int = 0  # frames handed to the sinks after decimation
     dropped: int = 0  # frames skipped to catch up with the newest audio
+    caught_up: int = 0  # frames older than max_lag_s answered anyway (the backlog was quick to answer)
     chunks: int = 0
     chunk_errors: int = 0
     sink_errors: int = 0
@@ -103,8 +113,9 @@ class EngineStats:
     started: float = field(default_factory=time.perf_counter)
 
     def to_json(self) -> dict:
-        return {"frames": self.frames, "dropped": self.dropped, "latency_ms": self.latency.summary(),
-                "compute_ms": self.compute.summary(), "sent": self.sent, "chunks": self.chunks,
+        return {"frames": self.frames, "dropped": self.dropped, "caught_up": self.caught_up,
+                "latency_ms": self.latency.summary(), "compute_ms": self.compute.summary(), "sent": self.sent,
+                "chunks": self.chunks,
                 "chunk_errors": self.chunk_errors, "sink_errors": self.sink_errors,
                 "source_overflows": self.source_overflows, "last_error": self.last_error,
                 "last_chunk_error": self.last_chunk_error,
@@ -117,7 +128,8 @@ class Engine:
     ``rate``: frames per second handed to the sinks (decimation; default the
     model fps). ``height_m``: the avatar's height (joints are scaled from the
     model's body height). ``smoother``: a One Euro filter for the joints, or
-    None. ``max_lag_s``: how stale a chunk may be before it is skipped (None:
+    None. ``max_lag_s``: how stale a chunk may be before it is skipped, unless
+    the backlog can be answered within a frame (see the module docstring; None:
     never skip, for unpaced inference). ``on_status``: called about once a
     second with this engine (the CLI's status line and the OSC status message).
     """
@@ -156,6 +168,7 @@ class Engine:
         if self.smoother is not None:
             self.smoother.reset()
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
+        self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
         self._prev_playing: list[int] | None = None
         self._last_sent_slot = -1
         self.stats = EngineStats()
@@ -188,15 +201,20 @@ class Engine:
         st.source_overflows += int(getattr(chunk, "overflow", 0) or 0)
         try:
             samples = np.asarray(chunk.samples, dtype=np.float32)
-            if self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s:
+            stale = self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s
+            if stale and not self._can_catch_up(t_took - chunk.t_handover):
                 self._skip(len(samples))
             elif len(samples):
                 if not all_finite(samples):  # sources clean samples; this guards against any that do not
                     samples = np.where(np.isfinite(samples), samples, 0.0)
+                frames_before = st.frames
                 frames = self.features.push(samples)
                 if len(frames):
                     tail = self.features.pending_samples
                     self._answer(frames, chunk, t_took, tail)
+                if stale:
+                    st.caught_up += st.frames - frames_before
+                self._load.add((time.perf_counter() - t_took) * self.sr / len(samples))
         except Exception as e:  # one bad chunk must not end the stream
             st.chunk_errors += 1
             st.last_error = st.last_chunk_error = f"chunk {st.chunks}: {type(e).__name__}: {e}"
@@ -208,6 +226,12 @@ class Engine:
             sil = np.full((k, self.stepper.info.features.n_mels), SILENCE_LOG, np.float32)
             now = time.perf_counter()
             self._answer(sil, None, now, 0)
+
+    def _can_catch_up(self, lag_s: float) -> bool:
+        """Whether a backlog of ``lag_s`` seconds is answered within CATCH_UP_FRAMES frame periods at the
+        recent pace (False before any chunk was timed)."""
+        pace = self._load.percentile(50)  # the median: a chunk that a pause of the machine hit does not count
+        return math.isfinite(pace) and lag_s * pace <= CATCH_UP_FRAMES / self.fps
 
     def _skip(self, n_samples: int) -> None:
         n = int(round(n_samples / self.hop))

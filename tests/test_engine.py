@@ -187,6 +187,38 @@ def test_stale_chunks_are_skipped_and_counted(test_models):
     assert len(rec.frames) == (len(x) - 4000) // HOP
 
 
+def _stale_after(x: np.ndarray, lag_s: float, n_fresh: int = 10):
+    """n_fresh chunks of 2000 samples handed over as they are taken, then the rest handed over ``lag_s`` s
+    before they are taken."""
+    for j, c in enumerate(_chunks(x, [2000] * (len(x) // 2000))):
+        yield c if j < n_fresh else Chunk(c.samples, time.perf_counter() - lag_s, c.media_time)
+
+
+def test_a_stale_backlog_that_is_quick_to_answer_is_caught_up(test_models):
+    """After a pause of the machine the engine is fast: 0.3 s of backlog takes under a frame to answer."""
+    x = _audio(2.0)
+    rec = Recorder()
+    eng = Engine(Stepper(test_models[0]), [rec], max_lag_s=0.05)
+    eng.run(_stale_after(x, 0.3))
+    assert eng.stats.dropped == 0 and eng.stats.caught_up == len(rec.frames) - 10 * 2000 // HOP
+    assert [f.index for f in rec.frames] == list(range(len(x) // HOP))  # nothing skipped
+    assert eng.stats.to_json()["caught_up"] == eng.stats.caught_up
+
+
+def test_a_stale_backlog_is_skipped_when_the_engine_is_slow_or_the_lag_long(test_models):
+    x = _audio(2.0)
+
+    def slow(frame):  # a sink that takes longer than a frame period: the engine cannot catch up
+        time.sleep(0.02)
+
+    for sinks, lag in (([slow], 0.3), ([], 1000.0)):  # a slow engine; a fast one but a backlog of 1000 s
+        rec = Recorder()
+        eng = Engine(Stepper(test_models[0]), [rec, *sinks], max_lag_s=0.05)
+        eng.run(_stale_after(x, lag))
+        assert eng.stats.caught_up == 0 and eng.stats.dropped == (len(x) - 10 * 2000) // HOP
+        assert len(rec.frames) == 10 * 2000 // HOP
+
+
 def test_bad_chunks_and_failing_sinks_do_not_stop_the_loop(test_models):
     x = _audio(1.0)
     seen = []
