@@ -53,13 +53,13 @@ import numpy as np
 
 from models import labels as L
 
+from . import onsets as ON
 from .stats import Histogram
 
 DEMO = Path(__file__).resolve().parent / "demo"
 DEMO_AUDIO = DEMO / "demo.ogg"
 DEMO_TRUTH = DEMO / "demo_truth.npz"
 RESPONSE_WINDOW_S = 0.5
-NEAR_ONSET_S = 0.1  # s, a sent note event this close to a true onset counts as near one
 STARTUP_TIMEOUT_S = 120.0  # s, the concurrent-streams bench waits this long for its processes to load
 
 
@@ -385,11 +385,8 @@ def response_latency(model: Path) -> dict:
         if len(hit):
             delays_on.append(1000 * hit[0] / fps)
 
-    # the other side: how many note events the stream sent, and how many of them came near a true onset
-    sent = np.nonzero(got["onset"][:T])[0]
-    near = int(round(NEAR_ONSET_S * fps))
-    true_on = np.array([f for f in onset_frames if f < T])
-    n_near = int(sum(np.min(np.abs(true_on - f)) <= near for f in sent)) if len(true_on) else 0
+    # the other side: the note events sent, matched one to one with the true onsets (±50 ms)
+    on = ON.score([got["onset"][:T]], [ON.true_onsets(starts[starts < T / fps])], fps)
 
     def summ(d, n):
         return {"events": n, "detected": len(d), "median_ms": float(np.median(d)) if d else None,
@@ -397,8 +394,9 @@ def response_latency(model: Path) -> dict:
 
     bow_sent = int(np.sum((bow_got[1:] != bow_got[:-1]) & (bow_got[1:] != none_bow)))
     return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already, "changes_sent": bow_sent},
-            "note_onset": {**summ(delays_on, len(onset_frames)), "events_sent": int(len(sent)),
-                           "sent_near_a_true_onset": n_near, "near_s": NEAR_ONSET_S},
+            "note_onset": {**summ(delays_on, len(onset_frames)), "events_sent": on["events"],
+                           "precision": on["precision"], "recall": on["recall"], "f1": on["f1"],
+                           "tolerance_s": ON.TOLERANCE_S},
             "window_s": RESPONSE_WINDOW_S, "lookahead_frames": eng.stepper.lookahead}
 
 
@@ -523,8 +521,8 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
             f"({rb['detected']}/{rb['events']} seen within {RESPONSE_WINDOW_S} s, "
             f"{rb['shown_before']} shown before they came; {rb['changes_sent']} bow changes streamed); "
             f"to a note onset: median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']}; "
-            f"{ro['events_sent']} note events sent, {ro['sent_near_a_true_onset']} of them within "
-            f"{NEAR_ONSET_S:g} s of a true onset)")
+            f"{ro['events_sent']} note events sent; one to one within ±{1000 * ON.TOLERANCE_S:.0f} ms: "
+            f"precision {ro['precision']:.2f}, recall {ro['recall']:.2f}, F1 {ro['f1']:.2f})")
     (out / "bench.json").write_text(json.dumps(res, indent=2))
     log(f"bench: {out / 'bench.json'}" + (f", {png}" if "histogram_png" in res else ""))
     return res

@@ -5,7 +5,8 @@ alike — only the chunk iterator differs (:mod:`realtime.sources`). Per chunk:
 streaming log-mel (:class:`models.features.StreamingLogMel`, the training
 features exactly), one :meth:`realtime.stepper.Stepper.step` for all frames
 the chunk completed, then per frame: One Euro smoothing, scaling to the
-avatar's height, a note-onset rule, the frame's sinks (OSC outputs, the npz
+avatar's height, note onsets (:mod:`realtime.onsets`, spectral flux on the
+same log-mel), the frame's sinks (OSC outputs, the npz
 recorder, the viewer) and the latency books (DESIGN.md §10):
 
 - *latency*: from the chunk's hand-over (``Chunk.t_handover``: the audio
@@ -37,9 +38,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models import labels as L
 from models.features import StreamingLogMel, all_finite
 
+from .onsets import OnsetDetector
 from .smoothing import OneEuro
 from .stats import Histogram, Window
 from .stepper import Stepper, head_views
@@ -50,7 +51,6 @@ CATCH_UP_FRAMES = 1.0  # a stale backlog is still answered when that takes at mo
 LOAD_WINDOW = 64  # chunks whose compute time per audio second give the engine's recent pace
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
-STRING, NONE_STRING = L.HEADS.index("string"), len(L.CLASSES["string"]) - 1
 
 
 def prepare_for_realtime(switch_interval_s: float | None = SWITCH_INTERVAL_S) -> None:
@@ -153,6 +153,7 @@ class Engine:
         self.hop = stepper.info.features.hop
         self.sr = stepper.info.features.sample_rate
         self.stop_event = threading.Event()
+        self.onsets = OnsetDetector(self.fps)
         self.warm_up()
         self.reset()
 
@@ -168,8 +169,10 @@ class Engine:
         if self.smoother is not None:
             self.smoother.reset()
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
+        self.onsets.reset()
+        self._onset_ring = [False] * (self.stepper.lookahead + 1)  # the last k + 1 input frames' decisions
+        self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
-        self._prev_playing: list[int] | None = None
         self._last_sent_slot = -1
         self.stats = EngineStats()
         self._next_status = time.perf_counter() + STATUS_PERIOD_S
@@ -237,6 +240,7 @@ class Engine:
         n = int(round(n_samples / self.hop))
         self.frame_offset += n
         self.stats.dropped += n
+        self.onsets.gap()
 
     # ------------------------------------------------------------ per frame
     def _answer(self, mel: np.ndarray, chunk, t_took: float, tail_samples: int) -> None:
@@ -247,9 +251,10 @@ class Engine:
         if chunk is not None:
             end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
         stats, smoother, scale = self.stats, self.smoother, self.scale
-        played = codes.tolist()  # (n, 4) plain ints, for the onset rule
+        detect, ring = self.onsets.push, self._onset_ring
         for i in range(n):
             f_in = first_in + i  # input frame of this output row
+            ring[f_in % (k + 1)] = detect(mel[i])
             if f_in < k:
                 continue
             f = f_in - k + self.frame_offset  # the frame it describes, in stream numbering
@@ -263,24 +268,22 @@ class Engine:
                 joints = smoother(joints, time_s)
             if scale != 1.0:
                 joints = joints * scale
-            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], self._onset(played[i]), t_hand)
+            onset = ring[(f_in - k) % (k + 1)] or self._onset_pending  # the frame it describes: k frames ago
+            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand)
             self.current = frame
             stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))
             if slot != self._last_sent_slot:
                 self._last_sent_slot = slot
+                self._onset_pending = False
                 self._emit(frame)
+            else:
+                self._onset_pending = onset
             t_sent = time.perf_counter()
             latency = 1000.0 * (t_sent - t_hand)
             stats.latency.add(latency)
             stats.compute.add(1000.0 * (t_sent - t_took))
             stats.recent_latency.add(latency)
-
-    def _onset(self, playing: list[int]) -> bool:
-        """A note starts when the played (bow, string, finger, position) changes while a string sounds."""
-        onset = playing[STRING] != NONE_STRING and playing != self._prev_playing
-        self._prev_playing = playing
-        return onset
 
     def _emit(self, frame: Frame) -> None:
         self.stats.sent += 1

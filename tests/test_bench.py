@@ -28,7 +28,7 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     for ev in ("bow_change", "note_onset"):
         assert res["response"][ev]["events"] > 0
     on = res["response"]["note_onset"]
-    assert 0 <= on["sent_near_a_true_onset"] <= on["events_sent"]
+    assert on["events_sent"] > 0 and 0 < on["precision"] <= 1 and 0 < on["recall"] <= 1 and 0 < on["f1"] <= 1
     assert res["response"]["bow_change"]["changes_sent"] >= 0
     assert (out / "latency_histogram.png").stat().st_size > 5000
     for line in ("step cost", "replay latency", "real-time factor", "streams", "floor", "response"):

@@ -252,6 +252,23 @@ def test_rate_decimation_height_and_smoothing(test_models):
         Engine(eng.stepper, rate=90)
 
 
+@pytest.mark.parametrize("k", [0, 2])
+def test_note_onsets_are_the_detectors_on_the_frames_they_describe(test_models, k):
+    from test_onsets import notes_audio
+
+    from realtime.onsets import onsets
+
+    x = notes_audio([0.3, 0.7, 1.1, 1.5, 1.6, 2.2])
+    want = onsets(logmel(x.astype(np.float64)), 60)
+    _, rec = _run(test_models[k], x, [333] * 300, smoother=None)
+    assert want.sum() >= 5 and (rec["onset"] == want[: len(rec["onset"])]).all()
+    assert len(rec["onset"]) == len(want)  # flushed: the look-ahead's last frames are answered too
+    _, half = _run(test_models[k], x, [333] * 300, smoother=None, rate=30)  # every second frame sent
+    sent = np.flatnonzero(half["onset"])
+    assert len(sent) == want.sum()  # an onset in a frame not sent goes with the next one sent
+    assert (half["frame"][sent] - np.flatnonzero(want) <= 1).all()
+
+
 def test_stats_json_has_the_contract_keys(test_models):
     x = _audio(1.0)
     eng, _ = _run(test_models[0], x, [800] * 40)
