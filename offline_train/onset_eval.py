@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any, cast
 
 import numpy as np
 
@@ -68,8 +69,9 @@ def tune(takes: list, fps: float) -> list[tuple[dict, dict]]:
     results = []
     keys = list(TUNE_GRID)
     fluxes = [flux(t.mel) for t in takes]
-    for values in itertools.product(*TUNE_GRID.values()):
-        cfg = OnsetConfig(**dict(zip(keys, values, strict=True)))
+    for delta, ratio, history, wait_s in itertools.product(*TUNE_GRID.values()):
+        cfg = OnsetConfig(delta=float(delta), ratio=float(ratio), history=int(history), wait_s=float(wait_s))
+        values = (delta, ratio, history, wait_s)
         s = score([pick(f, fps, cfg) for f in fluxes], [t.onsets for t in takes], fps)
         results.append((dict(zip(keys, values, strict=True)), s))
     return sorted(results, key=lambda r: -r[1]["f1"])
@@ -101,7 +103,8 @@ def main(argv=None) -> int:
         from .evaluate import open_model_file, stream_model_file
 
         st = open_model_file(a.model, fps)
-        res["label_rule"] = score([label_rule(stream_model_file(st, t).codes()) for t in takes], truths, fps)
+        codes = [stream_model_file(st, cast(Any, t)).codes() for t in takes]  # it reads the take's mel only
+        res["label_rule"] = score([label_rule(c) for c in codes], truths, fps)
     for name in ("spectral_flux", "label_rule"):
         if name in res:
             s = res[name]

@@ -129,7 +129,7 @@ def pick(fx: np.ndarray, fps: float, cfg: OnsetConfig | None = None) -> np.ndarr
     rising = np.nonzero(above[1:] & ~above[:-1])[0] + 1
     rising = rising[rising > h]  # a frame needs a whole history of flux before it (the level) to fire
     wait, last = max(1, int(round(cfg.wait_s * fps))), -(10**9)
-    for t in rising:
+    for t in rising.tolist():
         if t - last >= wait:
             out[t] = True
             last = t
