@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+_sum = np.add.reduce  # one C call (ndarray.sum and mean add Python-level wrappers, per frame)
 SAME_ONSET_S = 0.03  # s, true note starts closer than this count as one onset (scoring)
 TOLERANCE_S = 0.05  # s, an event this close to a true onset matches it (scoring; the MIREX onset task's)
 
@@ -80,17 +81,15 @@ class OnsetDetector:
         prev, cfg, i = self._prev, self.cfg, self._i
         self._i = i + 1
         if prev is None or self._diff is None:
-            self._prev, self._diff = np.array(mel, np.float64), np.empty(len(mel))
+            self._prev, self._diff = np.array(mel, np.float32), np.empty(len(mel), np.float32)
             self._above = False
             self._n = 0
             return False
         n_seen = self._n  # flux values since the (re)start, before this one
         self._n = n_seen + 1
-        cur = self._diff
-        cur[:] = mel
-        self._prev, self._diff = cur, prev  # swap: this frame is the next one's reference, prev's is scratch
-        rise = np.subtract(cur, prev, out=prev)
-        flux = float(np.maximum(rise, 0.0, out=rise).mean())
+        rise = np.subtract(mel, prev, out=self._diff)
+        prev[...] = mel
+        flux = float(_sum(np.maximum(rise, 0.0, out=rise))) / len(rise)
         hist = self._hist
         n = min(n_seen, cfg.history)  # the recent flux values (the first frame after a start has none)
         level = sum(hist[:n]) / n if n else 0.0
@@ -105,10 +104,10 @@ class OnsetDetector:
 
 def flux(mel: np.ndarray) -> np.ndarray:
     """(T,) spectral flux of a whole (T, n_mels) log-mel, as :class:`OnsetDetector` computes it (0 first)."""
-    m = np.asarray(mel, np.float64)
+    m = np.asarray(mel, np.float32)  # float32 as the frames come (and as fast); sums per frame as push does
     out = np.zeros(len(m))
     if len(m) > 1:
-        out[1:] = np.maximum(np.diff(m, axis=0), 0.0).mean(axis=1)
+        out[1:] = _sum(np.maximum(np.diff(m, axis=0), 0.0), axis=1).astype(np.float64) / m.shape[1]
     return out
 
 
