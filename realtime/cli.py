@@ -56,7 +56,7 @@ def _add_output(p: argparse.ArgumentParser) -> None:
                    help="stop after this much wall-clock time (e.g. a timed test of a looped replay)")
     p.add_argument("--max-lag", type=_max_lag, default=MAX_LAG_S, metavar="SECONDS",
                    help=f"skip audio handed over longer ago than this to catch up, counting its frames as "
-                        f"dropped, unless the whole backlog takes under a frame to answer (after a pause of "
+                        f"dropped, unless the whole backlog takes under 4 frames to answer (after a pause of "
                         f"the machine; counted as caught up) (default {MAX_LAG_S:g}; 'inf': never skip, "
                         "every frame answered however late)")
 

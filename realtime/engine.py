@@ -18,7 +18,8 @@ unprocessed (its frames are counted as dropped and frame numbers jump), so
 the engine always answers the newest audio — unless the whole backlog can be
 answered within :data:`CATCH_UP_FRAMES` frame periods at the engine's recent
 pace (the median compute time per second of audio of the last
-:data:`LOAD_WINDOW` chunks). That is the case after a pause of the machine:
+:data:`LOAD_WINDOW` chunks, measured as paced, so an over-estimate of an
+unpaced catch-up). That is the case after a pause of the machine:
 the engine is fast but everything waited, and answering the backlog costs a
 few milliseconds, where skipping it would lose frames for nothing. Those
 frames are counted as ``caught_up`` (their latency counts as it was). A chunk
@@ -47,7 +48,7 @@ from .stepper import Stepper, head_views
 
 STATUS_PERIOD_S = 1.0
 MAX_LAG_S = 0.25  # s, the default age after which a chunk is skipped (the engine answers the newest audio)
-CATCH_UP_FRAMES = 1.0  # a stale backlog is still answered when that takes at most this many frame periods
+CATCH_UP_FRAMES = 4.0  # a stale backlog is still answered when that takes at most this many frame periods
 LOAD_WINDOW = 64  # chunks whose compute time per audio second give the engine's recent pace
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
@@ -129,7 +130,7 @@ class Engine:
     model fps). ``height_m``: the avatar's height (joints are scaled from the
     model's body height). ``smoother``: a One Euro filter for the joints, or
     None. ``max_lag_s``: how stale a chunk may be before it is skipped, unless
-    the backlog can be answered within a frame (see the module docstring; None:
+    the backlog can be answered within a few frames (see the module docstring; None:
     never skip, for unpaced inference). ``on_status``: called about once a
     second with this engine (the CLI's status line and the OSC status message).
     """

@@ -195,7 +195,7 @@ def _stale_after(x: np.ndarray, lag_s: float, n_fresh: int = 10):
 
 
 def test_a_stale_backlog_that_is_quick_to_answer_is_caught_up(test_models):
-    """After a pause of the machine the engine is fast: 0.3 s of backlog takes under a frame to answer."""
+    """After a pause of the machine the engine is fast: 0.3 s of backlog takes a few ms to answer."""
     x = _audio(2.0)
     rec = Recorder()
     eng = Engine(Stepper(test_models[0]), [rec], max_lag_s=0.05)
