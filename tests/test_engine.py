@@ -219,6 +219,30 @@ def test_a_stale_backlog_is_skipped_when_the_engine_is_slow_or_the_lag_long(test
         assert len(rec.frames) == 10 * 2000 // HOP
 
 
+def test_a_paced_replay_catches_up_after_the_engine_thread_stalls(test_models, tmp_path):
+    """The replay thread goes on handing over audio while the engine thread is held 0.4 s (as when its CPU
+    is paused): the stale chunks are answered, none skipped."""
+    import soundfile as sf
+
+    from realtime.sources import FileSource
+
+    wav = tmp_path / "x.wav"
+    sf.write(wav, _audio(3.0), SR)
+    held = []
+
+    def stall_once(frame):
+        if frame.index == 60 and not held:
+            held.append(frame.index)
+            time.sleep(0.4)  # lets go of the interpreter: the replay thread keeps handing over
+
+    rec = Recorder()
+    eng = Engine(Stepper(test_models[0]), [rec, stall_once], max_lag_s=0.25)
+    with FileSource(wav, paced=True) as src:
+        eng.run(src.chunks())
+    assert held and eng.stats.dropped == 0 and eng.stats.caught_up > 0
+    assert [f.index for f in rec.frames] == list(range(len(rec.frames))) and len(rec.frames) >= 170
+
+
 def test_bad_chunks_and_failing_sinks_do_not_stop_the_loop(test_models):
     x = _audio(1.0)
     seen = []
