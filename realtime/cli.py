@@ -22,6 +22,7 @@ from models import skeleton as S
 
 from .engine import MAX_LAG_S
 from .errors import EngineError
+from .onsets import OnsetConfig
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
@@ -29,15 +30,21 @@ DEFAULT_HTTP = "127.0.0.1:8765"
 
 
 # ---------------------------------------------------------------- options
-def _add_model(p: argparse.ArgumentParser) -> None:
+def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
+    """The model options; with ``engine`` also the engine's own (height, smoothing, onsets)."""
     p.add_argument("--model", type=Path, default=None,
                    help=f"streaming model file (.onnx); default: the shipped {DEFAULT_MODEL.name}")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
+    if not engine:
+        return
     p.add_argument("--height", type=float, default=None, metavar="M",
                    help="the avatar's height in metres (joints are scaled from the model's body)")
     p.add_argument("--no-smooth", action="store_true", help="turn the One Euro smoothing off")
     p.add_argument("--min-cutoff", type=float, default=None, help="One Euro minimum cutoff (Hz)")
     p.add_argument("--beta", type=float, default=None, help="One Euro speed coefficient")
+    p.add_argument("--onset-delta", type=float, default=OnsetConfig.delta, metavar="LEVEL",
+                   help=f"note-onset threshold above the recent flux, in log-mel units per band (default "
+                        f"{OnsetConfig.delta:g}; higher: fewer onsets, for a noisy room)")
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
@@ -112,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle", type=float, default=2.0, help="stop after this long without datagrams (s)")
     p.add_argument("--wait", type=float, default=60.0, help="give up if nothing arrives for this long (s)")
     p = sub.add_parser("bench", help="measure compute, latency, real-time factor and concurrent streams")
-    _add_model(p)
+    _add_model(p, engine=False)  # bench measures the default engine settings
     p.add_argument("--seconds", type=float, default=60.0, help="paced replay length for the latency test")
     p.add_argument("--max-streams", type=int, default=32, help="most concurrent streams to try")
     p.add_argument("--stream-seconds", type=float, default=20.0, help="replay length of each parallel stream")
@@ -160,8 +167,12 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
     rate = getattr(a, "rate", None)
     if rate is not None and not 0 < rate <= stepper.fps:
         raise EngineError(f"--rate must be in (0, {stepper.fps}] frames/s, got {rate}")
-    return Engine(stepper, sinks, rate=rate, height_m=a.height, smoother=smoother, max_lag_s=max_lag_s,
-                  on_status=on_status)
+    try:
+        onsets = OnsetConfig(delta=a.onset_delta)
+    except ValueError as e:
+        raise EngineError(f"--onset-delta: {e}") from e
+    return Engine(stepper, sinks, rate=rate, height_m=a.height, smoother=smoother, onsets=onsets,
+                  max_lag_s=max_lag_s, on_status=on_status)
 
 
 def make_outputs(a):

@@ -41,7 +41,7 @@ import numpy as np
 
 from models.features import StreamingLogMel, all_finite
 
-from .onsets import OnsetDetector
+from .onsets import OnsetConfig, OnsetDetector
 from .smoothing import OneEuro
 from .stats import Histogram, Window
 from .stepper import Stepper, head_views
@@ -129,15 +129,17 @@ class Engine:
     ``rate``: frames per second handed to the sinks (decimation; default the
     model fps). ``height_m``: the avatar's height (joints are scaled from the
     model's body height). ``smoother``: a One Euro filter for the joints, or
-    None. ``max_lag_s``: how stale a chunk may be before it is skipped, unless
-    the backlog can be answered within a few frames (see the module docstring; None:
-    never skip, for unpaced inference). ``on_status``: called about once a
-    second with this engine (the CLI's status line and the OSC status message).
+    None. ``onsets``: the note-onset detector's settings (default
+    :class:`realtime.onsets.OnsetConfig`). ``max_lag_s``: how stale a chunk may
+    be before it is skipped, unless the backlog can be answered within a few
+    frames (see the module docstring; None: never skip, for unpaced inference).
+    ``on_status``: called about once a second with this engine (the CLI's
+    status line and the OSC status message).
     """
 
     def __init__(self, stepper: Stepper, sinks: Iterable[Sink] = (), *, rate: float | None = None,
                  height_m: float | None = None, smoother: OneEuro | None = None,
-                 max_lag_s: float | None = MAX_LAG_S,
+                 onsets: OnsetConfig | None = None, max_lag_s: float | None = MAX_LAG_S,
                  on_status: Callable[[Engine], None] | None = None) -> None:
         self.stepper = stepper
         self.fps = stepper.fps
@@ -154,7 +156,7 @@ class Engine:
         self.hop = stepper.info.features.hop
         self.sr = stepper.info.features.sample_rate
         self.stop_event = threading.Event()
-        self.onsets = OnsetDetector(self.fps)
+        self.onsets = OnsetDetector(self.fps, onsets)
         self.warm_up()
         self.reset()
 

@@ -12,6 +12,8 @@ from models import labels as L
 from models import skeleton as S
 from realtime import cli
 from realtime.capture import Capture
+from realtime.errors import EngineError
+from realtime.onsets import OnsetConfig
 
 SR = 24000
 
@@ -306,3 +308,16 @@ def test_max_lag_is_checked_and_passed_on(capsys):
         with pytest.raises(SystemExit):
             ap.parse_args(["replay", "x.wav", "--max-lag", bad])
         assert "expected a number of seconds > 0 (or inf)" in capsys.readouterr().err
+
+
+def test_onset_delta_is_checked_and_passed_on(test_models, capsys):
+    ap = cli.build_parser()
+    a = ap.parse_args(["replay", "x.wav", "--model", str(test_models[0]), "--onset-delta", "0.4"])
+    assert cli.make_engine(a, [], max_lag_s=None).onsets.cfg.delta == 0.4
+    assert ap.parse_args(["infer", "x.wav", "--out", "p.npz"]).onset_delta == OnsetConfig().delta
+    with pytest.raises(EngineError, match="--onset-delta: expected onset delta to be a finite number >= 0"):
+        bad = ["replay", "x.wav", "--model", str(test_models[0]), "--onset-delta", "-1"]
+        cli.make_engine(ap.parse_args(bad), [], max_lag_s=None)
+    with pytest.raises(SystemExit):  # bench measures the default engine: it takes no engine settings
+        ap.parse_args(["bench", "--no-smooth"])
+    assert "unrecognized arguments: --no-smooth" in capsys.readouterr().err
