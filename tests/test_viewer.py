@@ -75,9 +75,9 @@ CODES = [L.DOWN, L.A, 2, 0]  # down bow, A string, middle finger, 1st position
 CONF = [0.9, 0.8, 0.6, 0.7]
 
 
-def frame_msg(index: int, joints: np.ndarray = POSE) -> dict:
+def frame_msg(index: int, joints: np.ndarray = POSE, onset: bool = False) -> dict:
     return {"index": index, "time_s": index / 60.0, "joints": joints, "codes": CODES, "confidence": CONF,
-            "onset": False, "latency_ms": 3.0}
+            "onset": onset, "latency_ms": 3.0}
 
 
 @pytest.fixture
@@ -132,7 +132,7 @@ def test_sse_sends_the_newest_frame_as_json(viewer):
     conn, resp = open_events(viewer)
     try:
         first = read_event(resp)
-        assert first == {"seq": 0, "frame": None, "status": None}  # nothing published yet
+        assert first == {"seq": 0, "notes": 0, "frame": None, "status": None}  # nothing published yet
         viewer.set_status(59.9, 3.25, 7.5, 2)
         viewer.publish(frame_msg(42))
         ev = read_event(resp)
@@ -169,6 +169,11 @@ def test_sse_at_most_30_per_second_and_only_the_newest(viewer):
         t.join()
         assert 15 <= n <= 33, f"{n} events in 1 s, expected at most 30"
         assert seqs == sorted(seqs) and seqs[-1] - seqs[0] > 5 * n  # frames in between skipped, not queued
+        # the onsets of skipped frames still count: every 7th frame was published with one
+        assert json.loads(viewer.encoded()[1])["notes"] == 0
+        for j in range(50):
+            viewer.publish(frame_msg(j, onset=j % 7 == 0))
+        assert json.loads(viewer.encoded()[1])["notes"] == 8
     finally:
         conn.close()
 
@@ -498,7 +503,7 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         def pump():
             i = 0
             while not stop.is_set():
-                viewer.publish(frame_msg(1000 + i))
+                viewer.publish(frame_msg(1000 + i, onset=i % 20 == 10))  # a note every third of a second
                 if i % 30 == 0:
                     viewer.set_status(60.0, 3.2, 6.8, 1)
                 i += 1
@@ -522,6 +527,10 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
                            "document.getElementById('c-string').parentElement.getBoundingClientRect().width")
         assert abs(bar - CONF[1]) < 0.02
         assert browser.eval("document.getElementById('waiting').className") == ""
+        n_notes = int(browser.eval("document.getElementById('s-notes-n').textContent"))
+        assert n_notes >= 1  # the server counted the onsets; the page shows the count
+        browser.wait_for("document.getElementById('note-flash').className === 'flash on'")  # and lights
+        browser.wait_for(f"Number(document.getElementById('s-notes-n').textContent) > {n_notes}")
 
         m = bone_mask(img)
         n = int(m.sum())

@@ -18,6 +18,8 @@ so a slow or vanished browser costs one blocked thread (cut off after :data:`SEN
 An event's JSON::
 
     {"seq": 812,                      # increases with every published frame (0: none yet)
+     "notes": 96,                     # frames published with onset true so far (none lost when the page
+                                      # skips frames: it flashes when this grows)
      "frame": {"index": 811, "time_s": 13.52, "joints": [[x, y, z] × 75],  # metres, native frame
                "codes": [bow, string, finger, position], "confidence": [c × 4], "onset": false,
                "latency_ms": 3.1} | null,
@@ -107,6 +109,7 @@ class ViewerServer:
         self.hint = hint  # shown under "waiting for stream"; "" → the page's own line
         self._cond = threading.Condition()
         self._seq = 0
+        self._notes = 0  # published frames with an onset
         self._frame: dict | None = None
         self._status: dict | None = None
         self._version = 0  # bumped by frames and status alike
@@ -177,6 +180,7 @@ class ViewerServer:
         """
         with self._cond:
             self._seq += 1
+            self._notes += bool(msg.get("onset")) if isinstance(msg, dict) else 0
             self._frame = msg
             self._version += 1
             self._cond.notify_all()
@@ -204,14 +208,15 @@ class ViewerServer:
     def encoded(self) -> tuple[int, bytes]:
         """(version, JSON bytes) of the newest state; encoded once per version."""
         with self._cond:
-            version, frame, status, seq = self._version, self._frame, self._status, self._seq
+            version, frame, status = self._version, self._frame, self._status
+            seq, notes = self._seq, self._notes
             if self._encoded[0] == version:
                 return self._encoded
         try:
-            data = json.dumps({"seq": seq, "frame": frame, "status": status}, default=_json_default,
-                              separators=(",", ":"), allow_nan=False).encode()
+            data = json.dumps({"seq": seq, "notes": notes, "frame": frame, "status": status},
+                              default=_json_default, separators=(",", ":"), allow_nan=False).encode()
         except (TypeError, ValueError) as e:  # a message that is not JSON-able: say so on the page
-            data = json.dumps({"seq": seq, "frame": None, "status": status,
+            data = json.dumps({"seq": seq, "notes": notes, "frame": None, "status": status,
                                "error": f"the published frame is not JSON-able: {e}"}).encode()
         with self._cond:
             if version > self._encoded[0]:

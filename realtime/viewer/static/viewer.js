@@ -24,6 +24,7 @@
     stick: "#b07a42", hair: "rgba(240, 236, 224, 0.85)",
   };
   const STALE_MS = 1000;              // "waiting for stream" after this long without a new frame
+  const FLASH_MS = 150;               // the notes readout lights this long when a note begins
   const FOV = 36 * Math.PI / 180;      // vertical field of view
   const NEAR = 0.05;                   // m, near plane
   // Default orbit: in front of the performer, a little to their right, from above. The page's address
@@ -58,6 +59,7 @@
   let J = {};                           // joint name → index
   let state = null;                     // newest event
   let lastSeq = 0, lastFrameAt = -Infinity;
+  let lastNotes = -1, noteAt = -Infinity;  // the server's count of onsets; when it last grew
   const cam = { ...HOME, tx: 0, ty: 0.05, tz: 0.86 };
   // for scripts and checks: events and new frames received, waiting, a live pose drawn, the camera
   const view = { frames: 0, events: 0, waiting: true, drawn: false, camera: null };
@@ -305,6 +307,9 @@
     }
     setText("s-fps", st ? fmt(st.fps, 1) : "—");
     setText("s-dropped", st && Number.isFinite(st.dropped) ? String(st.dropped) : "—");
+    const notes = state && Number.isFinite(state.notes) ? state.notes : null;
+    setText("s-notes-n", notes === null ? "—" : String(notes));
+    setClass("note-flash", "flash" + (performance.now() - noteAt < FLASH_MS ? " on" : ""));
   }
 
   // ------------------------------------------------------------------ loop
@@ -353,6 +358,10 @@
       view.events++;
       state = msg;
       dirty = true;
+      if (Number.isFinite(msg.notes) && msg.notes > lastNotes) {  // a note began since the last event
+        if (lastNotes >= 0) { noteAt = performance.now(); setTimeout(redraw, FLASH_MS + 20); }
+        lastNotes = msg.notes;
+      }
       if (msg.seq && msg.seq !== lastSeq) {
         lastSeq = msg.seq;
         lastFrameAt = performance.now();
