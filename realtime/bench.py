@@ -228,6 +228,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
     audio_s, wall = 0.0, 0.0
+    polling = polling_out = None
     try:
         for _ in range(repeats):
             for receiver in RTF_RECEIVERS:
@@ -251,6 +252,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                 if polling is not None and polling_out is not None:
                     polling_out.close()
                     polling.close()
+                    polling = polling_out = None
                 audio = eng.stats.frames / eng.fps
                 passes[receiver].append(took / audio)
                 if receiver == RTF_RECEIVERS[0]:
@@ -259,6 +261,10 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     finally:
         sleeping_out.close()
         sleeping.close()
+        if polling_out is not None:  # a pass that raised midway: its receiver too
+            polling_out.close()
+        if polling is not None:
+            polling.close()
         if pinned:
             _pin(0, old)
     by = {r: {"rtf": float(np.median(v)), "passes": v} for r, v in passes.items()}
