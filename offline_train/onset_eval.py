@@ -67,13 +67,11 @@ def load_takes(data: Path, split: str, source: str = "") -> list[SimpleNamespace
 def tune(takes: list, fps: float) -> list[tuple[dict, dict]]:
     """Every TUNE_GRID setting scored on ``takes``, best F1 first."""
     results = []
-    keys = list(TUNE_GRID)
     fluxes = [flux(t.mel) for t in takes]
     for delta, ratio, history, wait_s in itertools.product(*TUNE_GRID.values()):
         cfg = OnsetConfig(delta=float(delta), ratio=float(ratio), history=int(history), wait_s=float(wait_s))
-        values = (delta, ratio, history, wait_s)
         s = score([pick(f, fps, cfg) for f in fluxes], [t.onsets for t in takes], fps)
-        results.append((dict(zip(keys, values, strict=True)), s))
+        results.append(({"delta": delta, "ratio": ratio, "history": history, "wait_s": wait_s}, s))
     return sorted(results, key=lambda r: -r[1]["f1"])
 
 

@@ -115,11 +115,10 @@ class EngineStats:
 
     def to_json(self) -> dict:
         return {"frames": self.frames, "dropped": self.dropped, "caught_up": self.caught_up,
-                "latency_ms": self.latency.summary(), "compute_ms": self.compute.summary(), "sent": self.sent,
-                "chunks": self.chunks,
-                "chunk_errors": self.chunk_errors, "sink_errors": self.sink_errors,
-                "source_overflows": self.source_overflows, "last_error": self.last_error,
-                "last_chunk_error": self.last_chunk_error,
+                "latency_ms": self.latency.summary(), "compute_ms": self.compute.summary(),
+                "sent": self.sent, "chunks": self.chunks, "chunk_errors": self.chunk_errors,
+                "sink_errors": self.sink_errors, "source_overflows": self.source_overflows,
+                "last_error": self.last_error, "last_chunk_error": self.last_chunk_error,
                 "wall_s": round(time.perf_counter() - self.started, 3)}
 
 
