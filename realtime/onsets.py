@@ -10,13 +10,12 @@ or a re-attack, not a decay). A frame is an onset when its flux crosses above
 after being below it (the rising edge, so the event is not held back a frame
 to find the peak), at least ``wait_s`` after the previous onset, and with a
 whole ``history`` behind it since the stream started (or frames went
-missing). The
-adaptive part follows the level of steady noise or tremolo; ``delta`` keeps
-digital silence and tiny changes quiet.
+missing). The adaptive part follows the level of steady noise or tremolo;
+``delta`` keeps digital silence and tiny changes quiet.
 
 The defaults were chosen on the validation takes of the built dataset
-(``python -m offline_train.onset_eval --split validation --tune``); the same
-command with ``--split test`` scores them against the test takes' true note
+(``python -m offline_train.onset_eval --data data/full --split validation
+--tune``); ``--split test --model FILE.onnx`` scores them against the test takes' true note
 starts, beside the old rule (an onset whenever the model's played string,
 finger, position or bow changed), which fired five times too often.
 """
