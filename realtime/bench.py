@@ -32,9 +32,9 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
    streamed frame that shows it (within 0.5 s; a bow change the stream
    already showed the frame before is counted apart, not as 0 ms), to which
    the engine's end-to-end latency adds; and the other side, how many bow
-   changes and note events the stream sent (and how many note events fell
-   within 0.1 s of a true onset), since a stream that changes its labels on
-   every frame would "detect" every change.
+   changes the stream sent, and its note events matched one to one with the
+   true onsets within ±50 ms (precision, recall, F1), since a stream that
+   fired on every frame would "detect" every change.
 """
 
 from __future__ import annotations
@@ -232,7 +232,6 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     try:
         for _ in range(repeats):
             for receiver in RTF_RECEIVERS:
-                polling = polling_out = None
                 eng.sinks = [sleeping_sink] if receiver == "sleeping" else []
                 if receiver == "polling":
                     polling = Drain(polling=True)
