@@ -53,6 +53,7 @@ import numpy as np
 
 from models import labels as L
 
+from . import events as EV
 from . import onsets as ON
 from .stats import Histogram
 
@@ -397,8 +398,14 @@ def response_latency(model: Path) -> dict:
         return {"events": n, "detected": len(d), "median_ms": float(np.median(d)) if d else None,
                 "p90_ms": float(np.percentile(d, 90)) if d else None}
 
+    # the bow events sent (changes of the held bow), matched one to one with the labels' changes (±0.1 s)
+    ev = EV.changes(got["held"][:T], "bow")
+    bow_ev = ON.score([ev], [(np.nonzero(EV.changes(lab[:T], "bow"))[0] + 1) / fps], fps, tol=EV.TOLERANCE_S)
     bow_sent = int(np.sum((bow_got[1:] != bow_got[:-1]) & (bow_got[1:] != none_bow)))
-    return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already, "changes_sent": bow_sent},
+    return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already, "changes_sent": bow_sent,
+                           "events_sent": bow_ev["events"], "labelled_changes": bow_ev["true_onsets"],
+                           "precision": bow_ev["precision"], "recall": bow_ev["recall"], "f1": bow_ev["f1"],
+                           "tolerance_s": EV.TOLERANCE_S},
             "note_onset": {**summ(delays_on, len(onset_frames)), "events_sent": on["events"],
                            "precision": on["precision"], "recall": on["recall"], "f1": on["f1"],
                            "tolerance_s": ON.TOLERANCE_S},
@@ -524,7 +531,10 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
         fmt = lambda v: "—" if v is None else f"{v:.0f}"  # noqa: E731
         log(f"bench: response to a bow change: median {fmt(rb['median_ms'])} ms media time "
             f"({rb['detected']}/{rb['events']} seen within {RESPONSE_WINDOW_S} s, "
-            f"{rb['shown_before']} shown before they came; {rb['changes_sent']} bow changes streamed); "
+            f"{rb['shown_before']} shown before they came; "
+            f"{rb['changes_sent']} changes of the frame codes, {rb['events_sent']} bow events for "
+            f"{rb['labelled_changes']} labelled changes, one to one within ±{1000 * EV.TOLERANCE_S:.0f} ms: "
+            f"precision {rb['precision']:.2f}, recall {rb['recall']:.2f}); "
             f"to a note onset: median {fmt(ro['median_ms'])} ms ({ro['detected']}/{ro['events']}; "
             f"{ro['events_sent']} note events sent; one to one within ±{1000 * ON.TOLERANCE_S:.0f} ms: "
             f"precision {ro['precision']:.2f}, recall {ro['recall']:.2f}, F1 {ro['f1']:.2f})")

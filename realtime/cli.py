@@ -22,6 +22,7 @@ from models import skeleton as S
 
 from .engine import MAX_LAG_S
 from .errors import EngineError
+from .events import HoldConfig
 from .onsets import OnsetConfig
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
@@ -31,7 +32,7 @@ DEFAULT_HTTP = "127.0.0.1:8765"
 
 # ---------------------------------------------------------------- options
 def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
-    """The model options; with ``engine`` also the engine's own (height, smoothing, onsets)."""
+    """The model options; with ``engine`` also the engine's own (height, smoothing, onsets, event holds)."""
     p.add_argument("--model", type=Path, default=None,
                    help=f"streaming model file (.onnx); default: the shipped {DEFAULT_MODEL.name}")
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
@@ -45,6 +46,11 @@ def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
     p.add_argument("--onset-delta", type=float, default=OnsetConfig.delta, metavar="LEVEL",
                    help=f"note-onset threshold above the recent flux, in log-mel units per band (default "
                         f"{OnsetConfig.delta:g}; higher: fewer onsets, for a noisy room)")
+    p.add_argument("--bow-hold", type=float, default=HoldConfig.bow_ms, metavar="MS",
+                   help=f"a new bow direction must hold this long before its event (default "
+                        f"{HoldConfig.bow_ms:g} ms; 0: an event on every change of the frame codes)")
+    p.add_argument("--string-hold", type=float, default=HoldConfig.string_ms, metavar="MS",
+                   help=f"the same for a new string (default {HoldConfig.string_ms:g} ms)")
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
@@ -171,8 +177,12 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
         onsets = OnsetConfig(delta=a.onset_delta)
     except ValueError as e:
         raise EngineError(f"--onset-delta: {e}") from e
+    try:
+        hold = HoldConfig(bow_ms=a.bow_hold, string_ms=a.string_hold)
+    except ValueError as e:
+        raise EngineError(f"--bow-hold/--string-hold: {e}") from e
     return Engine(stepper, sinks, rate=rate, height_m=a.height, smoother=smoother, onsets=onsets,
-                  max_lag_s=max_lag_s, on_status=on_status)
+                  event_hold=hold, max_lag_s=max_lag_s, on_status=on_status)
 
 
 def make_outputs(a):
@@ -208,7 +218,7 @@ class OscSink:
 
     def __call__(self, frame) -> None:
         self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence,
-                            frame.onset)
+                            frame.onset, frame.held)
 
 
 class StatusLine:

@@ -6,7 +6,8 @@ streaming log-mel (:class:`models.features.StreamingLogMel`, the training
 features exactly), one :meth:`realtime.stepper.Stepper.step` for all frames
 the chunk completed, then per frame: One Euro smoothing, scaling to the
 avatar's height, note onsets (:mod:`realtime.onsets`, spectral flux on the
-same log-mel), the frame's sinks (OSC outputs, the npz
+same log-mel), the held bow and string that their change events follow
+(:mod:`realtime.events`), the frame's sinks (OSC outputs, the npz
 recorder, the viewer) and the latency books (DESIGN.md §10):
 
 - *latency*: from the chunk's hand-over (``Chunk.t_handover``: the audio
@@ -41,6 +42,7 @@ import numpy as np
 
 from models.features import StreamingLogMel, all_finite
 
+from .events import HeldState, HoldConfig
 from .onsets import OnsetConfig, OnsetDetector
 from .smoothing import OneEuro
 from .stats import Histogram, Window
@@ -86,6 +88,7 @@ class Frame:
     heads: np.ndarray  # (4, HEAD_WIDTH) float32: the posteriors side by side (realtime.stepper.StepOutput)
     onset: bool
     t_handover: float  # perf_counter of the hand-over of its last sample
+    held: list[int] | None = None  # (4,) the held codes the bow/string events follow (-1: none yet)
 
     @property
     def posteriors(self) -> dict[str, np.ndarray]:
@@ -129,7 +132,9 @@ class Engine:
     model fps). ``height_m``: the avatar's height (joints are scaled from the
     model's body height). ``smoother``: a One Euro filter for the joints, or
     None. ``onsets``: the note-onset detector's settings (default
-    :class:`realtime.onsets.OnsetConfig`). ``max_lag_s``: how stale a chunk may
+    :class:`realtime.onsets.OnsetConfig`). ``event_hold``: how long a new bow
+    direction or string must hold before its change event (default
+    :class:`realtime.events.HoldConfig`). ``max_lag_s``: how stale a chunk may
     be before it is skipped, unless the backlog can be answered within a few
     frames (see the module docstring; None: never skip, for unpaced inference).
     ``on_status``: called about once a second with this engine (the CLI's
@@ -138,7 +143,8 @@ class Engine:
 
     def __init__(self, stepper: Stepper, sinks: Iterable[Sink] = (), *, rate: float | None = None,
                  height_m: float | None = None, smoother: OneEuro | None = None,
-                 onsets: OnsetConfig | None = None, max_lag_s: float | None = MAX_LAG_S,
+                 onsets: OnsetConfig | None = None, event_hold: HoldConfig | None = None,
+                 max_lag_s: float | None = MAX_LAG_S,
                  on_status: Callable[[Engine], None] | None = None) -> None:
         self.stepper = stepper
         self.fps = stepper.fps
@@ -156,6 +162,7 @@ class Engine:
         self.sr = stepper.info.features.sample_rate
         self.stop_event = threading.Event()
         self.onsets = OnsetDetector(self.fps, onsets)
+        self.held = HeldState((event_hold or HoldConfig()).frames(self.fps))
         self.warm_up()
         self.reset()
 
@@ -172,6 +179,7 @@ class Engine:
             self.smoother.reset()
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
         self.onsets.reset()
+        self.held.reset()
         self._onset_ring = [False] * (self.stepper.lookahead + 1)  # the last k + 1 input frames' decisions
         self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
@@ -253,7 +261,7 @@ class Engine:
         if chunk is not None:
             end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
         stats, smoother, scale = self.stats, self.smoother, self.scale
-        detect, ring = self.onsets.push, self._onset_ring
+        detect, ring, hold = self.onsets.push, self._onset_ring, self.held.push
         for i in range(n):
             f_in = first_in + i  # input frame of this output row
             ring[f_in % (k + 1)] = detect(mel[i])
@@ -271,7 +279,7 @@ class Engine:
             if scale != 1.0:
                 joints = joints * scale
             onset = ring[(f_in - k) % (k + 1)] or self._onset_pending  # the frame it describes: k frames ago
-            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand)
+            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand, hold(codes[i]))
             self.current = frame
             stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))

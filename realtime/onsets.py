@@ -165,13 +165,14 @@ def match(events_s: np.ndarray, true_s: np.ndarray, tol: float = TOLERANCE_S) ->
     return delays
 
 
-def score(events: list[np.ndarray], truths: list[np.ndarray], fps: float) -> dict:
-    """Events as (T,) bool per take (frame t is sent at its end, (t + 1) / fps) against true onsets (s)."""
+def score(events: list[np.ndarray], truths: list[np.ndarray], fps: float, tol: float = TOLERANCE_S) -> dict:
+    """Events as (T,) bool per take (frame t is sent at its end, (t + 1) / fps) against true times (s),
+    matched one to one within ±``tol`` s."""
     delays: list[float] = []
     n_events = n_true = 0
     for ev, tr in zip(events, truths, strict=True):
         times = (np.nonzero(ev)[0] + 1) / fps
-        delays += match(times, tr)
+        delays += match(times, tr, tol)
         n_events += len(times)
         n_true += len(tr)
     tp = len(delays)

@@ -18,7 +18,8 @@ Per frame, in this order (``frame`` = frame number, ``time`` = media time in s):
   of at most 1200 bytes each (4 bundles: 1148, 1184, 1200, 700 bytes). ``/syncviolin/playing`` is the
   last element of the last bundle (a bundle of its own only if it did not fit), so a receiver that
   handles bundles atomically sees a frame's joints and playing state together.
-- events, both profiles, plain messages after the frame's data, only when the value changes:
+- events, both profiles, plain messages after the frame's data, only when the value changes (the engine's
+  held value, :mod:`realtime.events`: a new bow direction or string once it has held a few frames):
   ``/syncviolin/event/bow i f s`` — frame, time, "up" | "down" (none when the bow stops);
   ``/syncviolin/event/string i f s`` — frame, time, "E" | "A" | "D" | "G" (none for "none");
   ``/syncviolin/event/note i f`` — frame, time of an onset (sent when the caller says so).
@@ -239,11 +240,12 @@ def datagrams_for_frame(frame: int, time_s: float, joints: np.ndarray, codes: np
 
 def event_datagrams(prev_codes: Sequence[int] | None, codes: Sequence[int], frame: int,
                     time_s: float) -> list[bytes]:
-    """Bow and string change events between the previous frame's codes (None: no previous) and ``codes``."""
+    """Bow and string change events between the previous frame's codes (None: no previous) and ``codes``
+    (a code of -1, "nothing held yet" (:mod:`realtime.events`), sends nothing)."""
     out = []
     for head, i, addr in (("bow", _BOW, ADDR_EVENT_BOW), ("string", _STRING, ADDR_EVENT_STRING)):
         code = int(codes[i])
-        if (prev_codes is None or int(prev_codes[i]) != code) and code != NONE[head]:
+        if (prev_codes is None or int(prev_codes[i]) != code) and code != NONE[head] and code >= 0:
             out.append(encode_message(addr, [int(frame), float(time_s), CLASSES[head][code]]))
     return out
 
@@ -343,15 +345,17 @@ class OscOutput:
                     st["bytes"] += n
 
     def send_frame(self, frame: int, time_s: float, joints: np.ndarray, codes: np.ndarray,
-                   confidence: np.ndarray, onset: bool = False) -> None:
+                   confidence: np.ndarray, onset: bool = False, held: list[int] | None = None) -> None:
         """Send one frame: joints (75, 3) float metres in the native (zup) frame, codes (4,) int bow, string,
-        finger, position, confidence (4,) 0…1; then bow/string events where the codes changed, and the note
-        event when ``onset``."""
+        finger, position, confidence (4,) 0…1; then bow/string events where the codes changed — or, given
+        ``held`` (4 ints, the engine's held codes, :mod:`realtime.events`), where those changed — and the
+        note event when ``onset``."""
         c, p = _check_frame(joints, codes, confidence)
         datagrams = self.encoder.encode_checked(frame, time_s, joints, c, p)
-        if c != self._prev_codes:
-            datagrams += event_datagrams(self._prev_codes, c, frame, time_s)
-            self._prev_codes = c
+        e = c if held is None else held
+        if e != self._prev_codes:
+            datagrams += event_datagrams(self._prev_codes, e, frame, time_s)
+            self._prev_codes = e
         if onset:
             datagrams.append(note_datagram(frame, time_s))
         self._send(datagrams)

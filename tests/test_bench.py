@@ -29,7 +29,9 @@ def test_bench_short_run(test_models, tmp_path, capsys):
         assert res["response"][ev]["events"] > 0
     on = res["response"]["note_onset"]
     assert on["events_sent"] > 0 and 0 < on["precision"] <= 1 and 0 < on["recall"] <= 1 and 0 < on["f1"] <= 1
-    assert res["response"]["bow_change"]["changes_sent"] >= 0
+    bc = res["response"]["bow_change"]
+    assert bc["changes_sent"] >= 0 and bc["labelled_changes"] > 0 and 0 <= bc["precision"] <= 1
+    assert bc["events_sent"] <= bc["changes_sent"] + 1  # held codes change no more often than the frame codes
     assert (out / "latency_histogram.png").stat().st_size > 5000
     for line in ("step cost", "replay latency", "real-time factor", "streams", "floor", "response"):
         assert line in text

@@ -318,6 +318,12 @@ def test_onset_delta_is_checked_and_passed_on(test_models, capsys):
     with pytest.raises(EngineError, match="--onset-delta: expected onset delta to be a finite number >= 0"):
         bad = ["replay", "x.wav", "--model", str(test_models[0]), "--onset-delta", "-1"]
         cli.make_engine(ap.parse_args(bad), [], max_lag_s=None)
+    a = ap.parse_args(["infer", "x.wav", "--out", "p.npz", "--model", str(test_models[0]), "--bow-hold", "50",
+                       "--string-hold", "0"])
+    assert cli.make_engine(a, [], max_lag_s=None).held.holds == (4, 1, 1, 1)
+    with pytest.raises(EngineError, match="--bow-hold/--string-hold: expected the string event hold in ms"):
+        bad = ["replay", "x.wav", "--model", str(test_models[0]), "--string-hold", "-3"]
+        cli.make_engine(ap.parse_args(bad), [], max_lag_s=None)
     with pytest.raises(SystemExit):  # bench measures the default engine: it takes no engine settings
         ap.parse_args(["bench", "--no-smooth"])
     assert "unrecognized arguments: --no-smooth" in capsys.readouterr().err

@@ -14,6 +14,7 @@ from models import labels as L
 from models.features import FeatureConfig, logmel
 from realtime.engine import Engine
 from realtime.errors import EngineError
+from realtime.events import HoldConfig, held
 from realtime.record import Recorder
 from realtime.stepper import StepOutput, Stepper
 
@@ -291,6 +292,18 @@ def test_note_onsets_are_the_detectors_on_the_frames_they_describe(test_models, 
     sent = np.flatnonzero(half["onset"])
     assert len(sent) == want.sum()  # an onset in a frame not sent goes with the next one sent
     assert (half["frame"][sent] - np.flatnonzero(want) <= 1).all()
+
+
+@pytest.mark.parametrize("hold", [HoldConfig(), HoldConfig(0, 0), HoldConfig(50, 100)])
+def test_frames_carry_the_held_codes_their_events_follow(test_models, hold):
+    x = _audio(3.0, seed=4)
+    eng, rec = _run(test_models[0], x, [333] * 300, smoother=None, event_hold=hold)
+    codes = np.stack([rec[h] for h in L.HEADS], axis=1)
+    assert np.array_equal(rec["held"], held(codes, hold.frames(eng.fps)))
+    if hold == HoldConfig(0, 0):
+        assert np.array_equal(rec["held"], codes)
+    eng.reset()  # a new stream holds afresh
+    assert eng.held.state == [-1] * len(L.HEADS)
 
 
 def test_stats_json_has_the_contract_keys(test_models):

@@ -244,6 +244,22 @@ def test_events_only_on_change(receiver, frame_data):
     out.close()
 
 
+def test_events_follow_the_held_codes_when_given(receiver, frame_data):
+    from realtime.events import HeldState
+
+    joints, _, conf = frame_data
+    hs = HeldState((2, 1, 1, 1))  # a new bow direction must hold 2 frames
+    with OscOutput([receiver.dest]) as out:
+        for k, b in enumerate([0, 1, 0, 0, 0, 1, 1]):  # up, a one-frame down, up, …, down from frame 5
+            codes = np.array([b, 1, 0, 0])
+            out.send_frame(k, k / 60, joints, codes, conf, held=hs.push(codes))
+        events = [(m.address.rsplit("/", 1)[1], m.params[0], m.params[2])
+                  for g in receiver.drain() for m in messages(g) if "/event/" in m.address]
+    # nothing held at frame 0 (-1): no bow event yet; the string holds at once; up once it held (frame 3,
+    # the blip at 1 never took over), down at 6; the frame codes (/playing) were sent as they came
+    assert events == [("string", 0, "A"), ("bow", 3, "up"), ("bow", 6, "down")]
+
+
 def test_a_frame_in_order_then_note_and_status(receiver, frame_data):
     joints, codes, conf = frame_data
     with OscOutput([receiver.dest], profile="frame", coords="unreal") as out:
