@@ -205,6 +205,22 @@ def _pin(pid: int, cpus: set[int]) -> None:
             pass
 
 
+def _cpu_times(cpu: int) -> list[int] | None:
+    """The kernel's time counters of one CPU (/proc/stat, USER_HZ ticks: user nice system idle iowait irq
+    softirq steal …), or None where there is no /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith(f"cpu{cpu} "):
+                    return [int(v) for v in line.split()[1:]]
+    except OSError:
+        pass
+    return None
+
+
+SOFTIRQ = 6  # index of the softirq counter in a /proc/stat cpu line
+
+
 def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     """Unpaced engine over the demo ``repeats`` times per far end, pinned to one CPU: wall / audio time.
 
@@ -212,7 +228,11 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     local receiver that sleeps between datagrams, the same OSC to one that
     polls, no OSC. ``rtf`` is the median pass of the first (a pass is ~2 s,
     so one pause of the virtual machine moves a single pass, not the figure)
-    with its ``passes``; ``by_receiver`` has every far end's median and passes.
+    with its ``passes``; ``by_receiver`` has every far end's median and passes,
+    and the share of the engine's CPU that the kernel spent in software
+    interrupts during them (``softirq_share``, from /proc/stat; None where
+    not pinned or not Linux): on the loopback interface a datagram is
+    delivered, and a sleeping receiver woken, there.
     The receivers run on the other CPUs.
     """
     from .engine import prepare_for_realtime
@@ -228,6 +248,8 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     eng = _engine(model, [], threads=threads, max_lag_s=None)
     prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
+    cpu = min(old) if pinned else -1
+    ticks: dict[str, list[int]] = {r: [0, 0] for r in RTF_RECEIVERS}  # softirq, all
     audio_s, wall = 0.0, 0.0
     polling = polling_out = None
     try:
@@ -245,9 +267,14 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                 warm.close()
                 eng.reset()
                 src = FileSource(DEMO_AUDIO, paced=False)
+                c0 = _cpu_times(cpu) if pinned else None
                 t0 = time.perf_counter()
                 eng.run(src.chunks(), flush=True)
                 took = time.perf_counter() - t0
+                c1 = _cpu_times(cpu) if pinned else None
+                if c0 is not None and c1 is not None:
+                    ticks[receiver][0] += c1[SOFTIRQ] - c0[SOFTIRQ]
+                    ticks[receiver][1] += sum(c1) - sum(c0)
                 src.close()
                 if polling is not None and polling_out is not None:
                     polling_out.close()
@@ -267,7 +294,9 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
             polling.close()
         if pinned:
             _pin(0, old)
-    by = {r: {"rtf": float(np.median(v)), "passes": v} for r, v in passes.items()}
+    by = {r: {"rtf": float(np.median(v)), "passes": v,
+              "softirq_share": round(ticks[r][0] / ticks[r][1], 3) if ticks[r][1] else None}
+          for r, v in passes.items()}
     return {"rtf": by[RTF_RECEIVERS[0]]["rtf"], "passes": passes[RTF_RECEIVERS[0]], "audio_s": audio_s,
             "wall_s": wall, "pinned_to_one_cpu": pinned, "by_receiver": by,
             "received_datagrams": sleeping.count}
@@ -508,6 +537,9 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
             f"of {len(rf['passes'])} passes over the demo: {' '.join(f'{v:.4f}' for v in rf['passes'])}); "
             f"in turn with it: {by['polling']['rtf']:.4f} to a polling receiver, {by['none']['rtf']:.4f} "
             "without OSC")
+        if all(v["softirq_share"] is not None for v in by.values()):
+            log("bench:   the engine's CPU in the kernel's software interrupts (loopback delivery, waking "
+                "the receiver): " + ", ".join(f"{by[r]['softirq_share']:.1%} {r}" for r in RTF_RECEIVERS))
     if "streams" in todo:
         res["streams"] = concurrent_streams(model, max_streams, stream_seconds, log=log)
         log(f"bench: {res['streams']['max_realtime_streams']} streams in real time at once "

@@ -21,6 +21,7 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     assert min(rf["passes"]) <= rf["rtf"] <= max(rf["passes"])
     by = rf["by_receiver"]
     assert list(by) == ["sleeping", "polling", "none"] and all(len(v["passes"]) == 5 for v in by.values())
+    assert all(v["softirq_share"] is None or 0 <= v["softirq_share"] <= 1 for v in by.values())
     assert by["sleeping"]["rtf"] == rf["rtf"] and rf["received_datagrams"] >= 5 * 2 * 2000  # 5 passes' frames
     assert res["streams"]["tried"] and res["streams"]["max_realtime_streams"] <= 2
     wf = res["wakeup_floor_ms"]
