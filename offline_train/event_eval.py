@@ -16,9 +16,6 @@ by F1 (tune on validation, report test).
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, cast
@@ -28,23 +25,16 @@ import numpy as np
 from realtime.events import EVENT_HEADS, TOLERANCE_S, HoldConfig, changes, held
 from realtime.onsets import score
 
+from . import split_scoring as SS
+
 HOLDS_MS = (0.0, 17.0, 33.0, 50.0, 67.0, 100.0, 133.0)
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "pretrained" / "default.onnx"
 
 
 def load_takes(data: Path, split: str, source: str = "") -> list[SimpleNamespace]:
-    """The split's takes as (name, fps, mel, labels)."""
-    files = sorted((Path(data) / split).glob("*.npz"))
-    if not files:
-        raise SystemExit(f"event_eval: no .npz files in {Path(data) / split} (expected a built dataset)")
-    out = []
-    for f in files:
-        with np.load(f) as z:
-            if source and str(z["source"]) != source:
-                continue
-            out.append(SimpleNamespace(name=f.stem, fps=int(z["fps"]), mel=z["mel"],
-                                       labels=z["labels"].astype(np.int64)))
-    return out
+    """The split's takes as (name, source, fps, mel, labels)."""
+    return SS.load_takes("event_eval", data, split, source,
+                         lambda z: {"mel": z["mel"], "labels": z["labels"].astype(np.int64)})
 
 
 def score_head(codes: list[np.ndarray], labels: list[np.ndarray], head: str, hold_ms: float,
@@ -60,20 +50,12 @@ def score_head(codes: list[np.ndarray], labels: list[np.ndarray], head: str, hol
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.event_eval",
-                                 description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="a built dataset (make data)")
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--source", default="", help="only takes of this source (default: all)")
+    ap = SS.parser("event_eval", __doc__, "score every hold in HOLDS_MS (prints the best)")
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="streaming model file (.onnx)")
-    ap.add_argument("--tune", action="store_true", help="score every hold in HOLDS_MS (prints the best)")
-    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
     takes = load_takes(a.data, a.split, a.source)
     if not takes:
-        print(f"event_eval: no {a.split} takes{' from ' + a.source if a.source else ''} in {a.data}",
-              file=sys.stderr)
-        return 2
+        return SS.no_takes("event_eval", a)
     from .evaluate import open_model_file, stream_model_file
 
     fps = takes[0].fps
@@ -94,15 +76,10 @@ def main(argv=None) -> int:
         for name in ("raw", "held"):
             s = r[name]
             print(f"event_eval: {a.split} ({len(takes)} takes) {head} {name} (hold {s['hold_ms']:g} ms): "
-                  f"F1 {s['f1']:.3f} precision {s['precision']:.3f} recall {s['recall']:.3f}, "
-                  f"{s['events']} events for {s['true_changes']} changes, "
-                  f"median delay {s['median_delay_ms']} ms")
+                  f"{SS.figures(s, 'true_changes', 'changes')}")
         for s in r.get("tuned", [])[:3]:
-            print(f"event_eval: tune {head} hold {s['hold_ms']:g} ms: F1 {s['f1']:.3f} precision "
-                  f"{s['precision']:.3f} recall {s['recall']:.3f}, {s['events']} events")
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=2))
+            print(f"event_eval: tune {head} hold {s['hold_ms']:g} ms: {SS.figures(s)}, {s['events']} events")
+    SS.write(a.out, res)
     return 0
 
 

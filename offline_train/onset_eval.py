@@ -18,10 +18,7 @@ test).
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, cast
@@ -30,6 +27,8 @@ import numpy as np
 
 from models import labels as L
 from realtime.onsets import TOLERANCE_S, OnsetConfig, flux, onsets, pick, score, true_onsets
+
+from . import split_scoring as SS
 
 TUNE_GRID = {"delta": (0.08, 0.156, 0.23, 0.31), "ratio": (0.0, 0.5, 1.0), "history": (2, 4, 8),
              "wait_s": (0.03, 0.05, 0.08)}
@@ -51,17 +50,8 @@ def _starts(z) -> np.ndarray:
 
 def load_takes(data: Path, split: str, source: str = "") -> list[SimpleNamespace]:
     """The split's takes as (name, source, fps, mel, onsets): only what scoring needs is read."""
-    files = sorted((Path(data) / split).glob("*.npz"))
-    if not files:
-        raise SystemExit(f"onset_eval: no .npz files in {Path(data) / split} (expected a built dataset)")
-    out = []
-    for f in files:
-        with np.load(f) as z:
-            if source and str(z["source"]) != source:
-                continue
-            out.append(SimpleNamespace(name=f.stem, source=str(z["source"]), fps=int(z["fps"]),
-                                       mel=z["mel"], onsets=true_onsets(_starts(z))))
-    return out
+    return SS.load_takes("onset_eval", data, split, source,
+                         lambda z: {"mel": z["mel"], "onsets": true_onsets(_starts(z))})
 
 
 def tune(takes: list, fps: float) -> list[tuple[dict, dict]]:
@@ -76,21 +66,13 @@ def tune(takes: list, fps: float) -> list[tuple[dict, dict]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.onset_eval",
-                                 description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="a built dataset (make data)")
-    ap.add_argument("--split", default="test")
-    ap.add_argument("--source", default="", help="only takes of this source (default: all)")
+    ap = SS.parser("onset_eval", __doc__, "search the detector's settings (prints the best)")
     ap.add_argument("--model", type=Path, default=None, help="also score the old label-change rule of this "
                                                                  "streaming model file (.onnx)")
-    ap.add_argument("--tune", action="store_true", help="search the detector's settings (prints the best)")
-    ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
     takes = load_takes(a.data, a.split, a.source)
     if not takes:
-        print(f"onset_eval: no {a.split} takes{' from ' + a.source if a.source else ''} in {a.data}",
-              file=sys.stderr)
-        return 2
+        return SS.no_takes("onset_eval", a)
     fps = takes[0].fps
     truths = [t.onsets for t in takes]
     res: dict = {"split": a.split, "source": a.source or "all", "takes": len(takes),
@@ -106,18 +88,14 @@ def main(argv=None) -> int:
     for name in ("spectral_flux", "label_rule"):
         if name in res:
             s = res[name]
-            print(f"onset_eval: {a.split} ({len(takes)} takes) {name}: F1 {s['f1']:.3f} precision "
-                  f"{s['precision']:.3f} recall {s['recall']:.3f}, {s['events']} events for "
-                  f"{s['true_onsets']} onsets, median delay {s['median_delay_ms']} ms")
+            print(f"onset_eval: {a.split} ({len(takes)} takes) {name}: "
+                  f"{SS.figures(s, 'true_onsets', 'onsets')}")
     if a.tune:
         ranked = tune(takes, fps)
         res["tuned"] = [{"config": c, **s} for c, s in ranked[:10]]
         for c, s in ranked[:5]:
-            print(f"onset_eval: tune {c}: F1 {s['f1']:.3f} precision {s['precision']:.3f} recall "
-                  f"{s['recall']:.3f}")
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=2))
+            print(f"onset_eval: tune {c}: {SS.figures(s)}")
+    SS.write(a.out, res)
     return 0
 
 

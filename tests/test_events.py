@@ -1,10 +1,9 @@
 """Bow and string change events (realtime.events), through the OSC output, and their scoring
 (offline_train.event_eval)."""
-import json
 
 import numpy as np
 import pytest
-from test_evaluate import make_take
+from test_evaluate import score_tiny_split
 
 from models import labels as L
 from offline_train import event_eval as EE
@@ -60,14 +59,7 @@ def test_hold_settings_in_ms_become_frames_and_are_checked():
 
 
 def test_the_command_on_a_tiny_dataset(tmp_path, test_models, capsys):
-    rng = np.random.default_rng(5)
-    (tmp_path / "validation").mkdir()
-    for i in range(2):
-        np.savez(tmp_path / "validation" / f"t{i}.npz", **make_take(rng), source=np.str_("synthetic"))
-    out = tmp_path / "ev.json"
-    assert EE.main(["--data", str(tmp_path), "--split", "validation", "--model", str(test_models[0]),
-                    "--tune", "--out", str(out)]) == 0
-    res = json.loads(out.read_text())
+    res = score_tiny_split(EE.main, tmp_path, test_models[0])
     assert res["takes"] == 2
     for head in EV.EVENT_HEADS:
         r = res[head]

@@ -1,9 +1,8 @@
 """Note onsets from the log-mel stream (realtime.onsets) and their scoring (offline_train.onset_eval)."""
-import json
 
 import numpy as np
 import pytest
-from test_evaluate import make_take
+from test_evaluate import score_tiny_split
 
 from models import features as F
 from offline_train import onset_eval as OE
@@ -86,14 +85,7 @@ def test_matching_and_scores():
 
 
 def test_the_command_on_a_tiny_dataset(tmp_path, test_models, capsys):
-    rng = np.random.default_rng(5)
-    (tmp_path / "validation").mkdir()
-    for i in range(2):
-        np.savez(tmp_path / "validation" / f"t{i}.npz", **make_take(rng), source=np.str_("synthetic"))
-    out = tmp_path / "on.json"
-    assert OE.main(["--data", str(tmp_path), "--split", "validation", "--model", str(test_models[0]),
-                    "--tune", "--out", str(out)]) == 0
-    res = json.loads(out.read_text())
+    res = score_tiny_split(OE.main, tmp_path, test_models[0])
     assert res["takes"] == 2 and res["spectral_flux"]["true_onsets"] == 14  # 7 separate notes per take
     fl = res["spectral_flux"]
     assert 0 < fl["matched"] <= min(fl["events"], fl["true_onsets"]) and 0 < fl["f1"] <= 1
