@@ -5,17 +5,20 @@
 
 Streams the model file (default: the shipped model) over each take, as the
 engine does, and scores its events (:mod:`realtime.events`: a change of the
-bow direction or string once the new value has held) against the frames
-where the take's labels change to a direction or a string. An event matches
-an unmatched labelled change within ±:data:`realtime.events.TOLERANCE_S`
-(frame end times on both sides); precision, recall and F1 over all takes and
-the median delay, for the default holds beside the raw frame codes (hold 0).
-``--tune`` scores every hold of :data:`HOLDS_MS` per head and prints the best
-by F1 (tune on validation, report test).
+bow direction or string once the new value has held, for less long just after
+a heard note onset) against the frames where the take's labels change to a
+direction or a string. An event matches an unmatched labelled change within
+±:data:`realtime.events.TOLERANCE_S` (frame end times on both sides);
+precision, recall and F1 over all takes and the median delay, for the default
+holds (``held``) beside the raw frame codes (``raw``, no hold) and a plain hold
+that ignores the onsets (``plain``: 17 ms bow, 33 ms string). ``--tune``
+scores every setting of :data:`TUNE_GRID` per head and prints the best by F1
+(tune on validation, report test).
 """
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, cast
@@ -23,30 +26,44 @@ from typing import Any, cast
 import numpy as np
 
 from realtime.events import EVENT_HEADS, TOLERANCE_S, HoldConfig, changes, held
-from realtime.onsets import score
+from realtime.onsets import onsets, score
 
 from . import split_scoring as SS
 
-HOLDS_MS = (0.0, 17.0, 33.0, 50.0, 67.0, 100.0, 133.0)
+# per head: hold (ms, at most 117: an event never later than that), hold after an onset, onset window
+TUNE_GRID = {"hold_ms": (0.0, 17.0, 33.0, 50.0, 67.0, 100.0, 117.0), "onset_ms": (0.0, 17.0, 33.0),
+             "window_ms": (50.0, 100.0)}
+PLAIN_MS = {"bow": 17.0, "string": 33.0}  # the plain holds (no onset path), the best such on validation
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "pretrained" / "default.onnx"
 
 
 def load_takes(data: Path, split: str, source: str = "") -> list[SimpleNamespace]:
-    """The split's takes as (name, source, fps, mel, labels)."""
-    return SS.load_takes("event_eval", data, split, source,
-                         lambda z: {"mel": z["mel"], "labels": z["labels"].astype(np.int64)})
+    """The split's takes as (name, source, fps, mel, labels, onsets: the engine's detector on the mel)."""
+    def read(z) -> dict:
+        return {"mel": z["mel"], "labels": z["labels"].astype(np.int64),
+                "onsets": onsets(z["mel"], int(z["fps"]))}
+
+    return SS.load_takes("event_eval", data, split, source, read)
 
 
-def score_head(codes: list[np.ndarray], labels: list[np.ndarray], head: str, hold_ms: float,
-               fps: int) -> dict:
-    """The events of ``head`` from per-take (T, 4) frame codes at one hold, against the labels' changes."""
-    cfg = HoldConfig(**{f"{h}_ms": (hold_ms if h == head else 0.0) for h in EVENT_HEADS})
-    holds = cfg.frames(fps)
-    events = [changes(held(c, holds), head) for c in codes]
-    truths = [(np.nonzero(changes(lab, head))[0] + 1) / fps for lab in labels]
+def head_config(head: str, hold_ms: float, onset_ms: float, window_ms: float) -> HoldConfig:
+    """``head``'s holds as given, the other head's off."""
+    other = next(h for h in EVENT_HEADS if h != head)
+    return HoldConfig(**{f"{head}_ms": hold_ms, f"{head}_onset_ms": onset_ms, "onset_window_ms": window_ms,
+                         f"{other}_ms": 0.0, f"{other}_onset_ms": 0.0})
+
+
+def score_head(takes: list, codes: list[np.ndarray], head: str, cfg: HoldConfig) -> dict:
+    """The events of ``head`` from per-take (T, 4) frame codes under ``cfg``, against the labels' changes."""
+    fps = takes[0].fps
+    holds, fast, window = cfg.frames(fps)
+    events = [changes(held(c, holds, fast, window, t.onsets), head)
+              for c, t in zip(codes, takes, strict=True)]
+    truths = [(np.nonzero(changes(t.labels, head))[0] + 1) / fps for t in takes]
     s = score(events, truths, fps, tol=TOLERANCE_S)
     s["true_changes"] = s.pop("true_onsets")
-    return {"hold_ms": hold_ms, **s}
+    return {"hold_ms": getattr(cfg, f"{head}_ms"), "onset_ms": getattr(cfg, f"{head}_onset_ms"),
+            "window_ms": cfg.onset_window_ms, **s}
 
 
 def main(argv=None) -> int:
@@ -61,26 +78,33 @@ def main(argv=None) -> int:
     fps = takes[0].fps
     st = open_model_file(a.model, fps)
     codes = [stream_model_file(st, cast(Any, t)).codes().astype(np.int64) for t in takes]
-    labels = [t.labels for t in takes]
     default = HoldConfig()
     res: dict = {"split": a.split, "source": a.source or "all", "takes": len(takes), "model": str(a.model),
                  "tolerance_s": TOLERANCE_S}
     for head in EVENT_HEADS:
-        hold = getattr(default, f"{head}_ms")
-        r: dict[str, Any] = {"raw": score_head(codes, labels, head, 0.0, fps),
-                             "held": score_head(codes, labels, head, hold, fps)}
+        plain = PLAIN_MS[head]
+        r: dict[str, Any] = {
+            "raw": score_head(takes, codes, head, head_config(head, 0.0, 0.0, 0.0)),
+            "plain": score_head(takes, codes, head, head_config(head, plain, plain, 0.0)),
+            "held": score_head(takes, codes, head, head_config(
+                head, getattr(default, f"{head}_ms"), getattr(default, f"{head}_onset_ms"),
+                default.onset_window_ms))}
         if a.tune:
-            r["tuned"] = sorted((score_head(codes, labels, head, h, fps) for h in HOLDS_MS),
-                                key=lambda s: -s["f1"])
+            r["tuned"] = sorted((score_head(takes, codes, head, head_config(head, *v))
+                                 for v in itertools.product(*TUNE_GRID.values())), key=lambda s: -s["f1"])
         res[head] = r
-        for name in ("raw", "held"):
+        for name in ("raw", "plain", "held"):
             s = r[name]
-            print(f"event_eval: {a.split} ({len(takes)} takes) {head} {name} (hold {s['hold_ms']:g} ms): "
+            print(f"event_eval: {a.split} ({len(takes)} takes) {head} {name} ({_holds(s)}): "
                   f"{SS.figures(s, 'true_changes', 'changes')}")
         for s in r.get("tuned", [])[:3]:
-            print(f"event_eval: tune {head} hold {s['hold_ms']:g} ms: {SS.figures(s)}, {s['events']} events")
+            print(f"event_eval: tune {head} {_holds(s)}: {SS.figures(s)}, {s['events']} events")
     SS.write(a.out, res)
     return 0
+
+
+def _holds(s: dict) -> str:
+    return f"hold {s['hold_ms']:g} ms, {s['onset_ms']:g} ms within {s['window_ms']:g} ms of an onset"
 
 
 if __name__ == "__main__":

@@ -48,9 +48,12 @@ def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
                         f"{OnsetConfig.delta:g}; higher: fewer onsets, for a noisy room)")
     p.add_argument("--bow-hold", type=float, default=HoldConfig.bow_ms, metavar="MS",
                    help=f"a new bow direction must hold this long before its event (default "
-                        f"{HoldConfig.bow_ms:g} ms; 0: an event on every change of the frame codes)")
+                        f"{HoldConfig.bow_ms:g} ms; within {HoldConfig.onset_window_ms:g} ms of a heard note "
+                        f"onset {HoldConfig.bow_onset_ms:g} ms, or this if shorter; 0: an event on every "
+                        "change of the frame codes)")
     p.add_argument("--string-hold", type=float, default=HoldConfig.string_ms, metavar="MS",
-                   help=f"the same for a new string (default {HoldConfig.string_ms:g} ms)")
+                   help=f"the same for a new string (default {HoldConfig.string_ms:g} ms; near an onset "
+                        f"{HoldConfig.string_onset_ms:g} ms)")
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:

@@ -133,8 +133,8 @@ class Engine:
     model's body height). ``smoother``: a One Euro filter for the joints, or
     None. ``onsets``: the note-onset detector's settings (default
     :class:`realtime.onsets.OnsetConfig`). ``event_hold``: how long a new bow
-    direction or string must hold before its change event (default
-    :class:`realtime.events.HoldConfig`). ``max_lag_s``: how stale a chunk may
+    direction or string must hold before its change event, in general and
+    after a heard onset (default :class:`realtime.events.HoldConfig`). ``max_lag_s``: how stale a chunk may
     be before it is skipped, unless the backlog can be answered within a few
     frames (see the module docstring; None: never skip, for unpaced inference).
     ``on_status``: called about once a second with this engine (the CLI's
@@ -162,7 +162,7 @@ class Engine:
         self.sr = stepper.info.features.sample_rate
         self.stop_event = threading.Event()
         self.onsets = OnsetDetector(self.fps, onsets)
-        self.held = HeldState((event_hold or HoldConfig()).frames(self.fps))
+        self.held = HeldState(*(event_hold or HoldConfig()).frames(self.fps))
         self.warm_up()
         self.reset()
 
@@ -278,8 +278,10 @@ class Engine:
                 joints = smoother(joints, time_s)
             if scale != 1.0:
                 joints = joints * scale
-            onset = ring[(f_in - k) % (k + 1)] or self._onset_pending  # the frame it describes: k frames ago
-            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand, hold(codes[i]))
+            heard = ring[(f_in - k) % (k + 1)]  # the onset decision of the frame it describes: k frames ago
+            onset = heard or self._onset_pending
+            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand,
+                          hold(codes[i], heard))
             self.current = frame
             stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))

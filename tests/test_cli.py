@@ -320,8 +320,9 @@ def test_onset_delta_is_checked_and_passed_on(test_models, capsys):
         cli.make_engine(ap.parse_args(bad), [], max_lag_s=None)
     a = ap.parse_args(["infer", "x.wav", "--out", "p.npz", "--model", str(test_models[0]), "--bow-hold", "50",
                        "--string-hold", "0"])
-    assert cli.make_engine(a, [], max_lag_s=None).held.holds == (4, 1, 1, 1)
-    with pytest.raises(EngineError, match="--bow-hold/--string-hold: expected the string event hold in ms"):
+    held = cli.make_engine(a, [], max_lag_s=None).held
+    assert held.holds == (4, 1, 1, 1) and held.fast == (1, 1, 1, 1)
+    with pytest.raises(EngineError, match="--bow-hold/--string-hold: expected the event hold string_ms"):
         bad = ["replay", "x.wav", "--model", str(test_models[0]), "--string-hold", "-3"]
         cli.make_engine(ap.parse_args(bad), [], max_lag_s=None)
     with pytest.raises(SystemExit):  # bench measures the default engine: it takes no engine settings

@@ -294,12 +294,14 @@ def test_note_onsets_are_the_detectors_on_the_frames_they_describe(test_models, 
     assert (half["frame"][sent] - np.flatnonzero(want) <= 1).all()
 
 
-@pytest.mark.parametrize("hold", [HoldConfig(), HoldConfig(0, 0), HoldConfig(50, 100)])
+@pytest.mark.parametrize("hold", [HoldConfig(), HoldConfig(0, 0), HoldConfig(50, 100, 17, 0, 200)])
 def test_frames_carry_the_held_codes_their_events_follow(test_models, hold):
-    x = _audio(3.0, seed=4)
+    from test_onsets import notes_audio
+
+    x = notes_audio([0.3, 0.7, 1.1, 1.5, 1.6, 2.2])  # onsets heard: the fast holds come into play
     eng, rec = _run(test_models[0], x, [333] * 300, smoother=None, event_hold=hold)
     codes = np.stack([rec[h] for h in L.HEADS], axis=1)
-    assert np.array_equal(rec["held"], held(codes, hold.frames(eng.fps)))
+    assert np.array_equal(rec["held"], held(codes, *hold.frames(eng.fps), onsets=rec["onset"]))
     if hold == HoldConfig(0, 0):
         assert np.array_equal(rec["held"], codes)
     eng.reset()  # a new stream holds afresh
