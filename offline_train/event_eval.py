@@ -13,7 +13,9 @@ precision, recall and F1 over all takes and the median delay, for the default
 holds (``held``) beside the raw frame codes (``raw``, no hold) and a plain hold
 that ignores the onsets (``plain``: 17 ms bow, 33 ms string). ``--tune``
 scores every setting of :data:`TUNE_GRID` per head and prints the best by F1
-(tune on validation, report test).
+(tune on validation, report test). ``--plot FILE.png`` draws a few seconds of
+one take (the first YTVF one, if any): the labels, the frame codes, the held
+codes, the events and the heard onsets.
 """
 
 from __future__ import annotations
@@ -69,6 +71,8 @@ def score_head(takes: list, codes: list[np.ndarray], head: str, cfg: HoldConfig)
 def main(argv=None) -> int:
     ap = SS.parser("event_eval", __doc__, "score every hold in HOLDS_MS (prints the best)")
     ap.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="streaming model file (.onnx)")
+    ap.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+                    help="draw a few seconds of one take's events (the first YTVF take, if any)")
     a = ap.parse_args(argv)
     takes = load_takes(a.data, a.split, a.source)
     if not takes:
@@ -99,8 +103,61 @@ def main(argv=None) -> int:
                   f"{SS.figures(s, 'true_changes', 'changes')}")
         for s in r.get("tuned", [])[:3]:
             print(f"event_eval: tune {head} {_holds(s)}: {SS.figures(s)}, {s['events']} events")
+    if a.plot:
+        k = next((i for i, t in enumerate(takes) if t.source == "ytvf"), 0)
+        a.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_excerpt(takes[k], codes[k], a.plot)
     SS.write(a.out, res)
     return 0
+
+
+PLOT_SECONDS = 6.0
+
+
+def plot_excerpt(take: SimpleNamespace, codes: np.ndarray, path: Path, cfg: HoldConfig | None = None) -> None:
+    """The :data:`PLOT_SECONDS` of ``take`` with the most labelled changes: per event head, the labels, the
+    frame codes and the held codes (their steps), the labelled changes and the events (marks), the heard
+    onsets (lines)."""
+    from models import labels as L
+
+    from .evaluate import _plt
+
+    plt = _plt()
+    cfg = cfg or HoldConfig()
+    fps = take.fps
+    hd = held(codes, *cfg.frames(fps), onsets=take.onsets)
+    n = min(len(codes), int(PLOT_SECONDS * fps))
+    busy = np.sum([changes(take.labels, h) for h in EVENT_HEADS], axis=0)  # the window with most changes
+    s0 = int(np.argmax(np.convolve(busy, np.ones(n), "valid"))) if len(codes) > n else 0
+    t = (np.arange(s0, s0 + n) + 1.0) / fps
+    fig, axes = plt.subplots(len(EVENT_HEADS), 1, figsize=(11, 5.5), sharex=True)
+    for ax, head in zip(axes, EVENT_HEADS, strict=True):
+        i = L.HEADS.index(head)
+        names = list(L.CLASSES[head])
+        for on in t[take.onsets[s0:s0 + n]]:
+            ax.axvline(on, color="0.85", lw=0.8, zorder=0)
+        ax.step(t, take.labels[s0:s0 + n, i], where="post", color="black", lw=2.2, label="labels")
+        ax.step(t, codes[s0:s0 + n, i] + 0.12, where="post", color="tab:orange", lw=0.9, alpha=0.8,
+                label="frame codes (/playing)")
+        ax.step(t, np.where(hd[s0:s0 + n, i] >= 0, hd[s0:s0 + n, i], np.nan) - 0.12, where="post",
+                color="tab:blue", lw=1.6, label="held codes")
+        for rows, y, mark, color, what in (
+                (changes(take.labels, head), len(names) - 0.35, "v", "black", "labelled change"),
+                (changes(codes, head), len(names) - 0.6, "|", "tab:orange", "event on every change (before)"),
+                (changes(hd, head), len(names) - 0.85, "o", "tab:blue", "event now")):
+            e = t[rows[s0:s0 + n]]
+            ax.plot(e, np.full(len(e), y), mark, color=color, ms=5, ls="none", label=what)
+        ax.set_yticks(range(len(names)), names)
+        ax.set_ylim(-0.5, len(names) - 0.2)
+        ax.set_ylabel(head)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_title(f"bow and string events, {take.name} (grey lines: heard note onsets)")
+    axes[-1].set_xlabel("time (s)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _holds(s: dict) -> str:

@@ -27,7 +27,7 @@ TRAIN_ARGS = ["--steps", STEPS, "--val-every", STEPS, "--window", "48", "--batch
               "--batch-bf", "4"]
 
 
-def score_tiny_split(main, root, model) -> dict:
+def score_tiny_split(main, root, model, more=()) -> dict:
     """A scoring command's ``main`` (onset_eval, event_eval) with ``--tune`` on 2 synthetic takes of
     :func:`make_take` in ``root``/validation, with the streaming ``model``; the JSON it wrote."""
     rng = np.random.default_rng(5)
@@ -36,7 +36,7 @@ def score_tiny_split(main, root, model) -> dict:
         np.savez(root / "validation" / f"t{i}.npz", **make_take(rng), source=np.str_("synthetic"))
     out = root / "scores.json"
     assert main(["--data", str(root), "--split", "validation", "--model", str(model), "--tune",
-                 "--out", str(out)]) == 0
+                 "--out", str(out), *more]) == 0
     return json.loads(out.read_text())
 
 

@@ -83,7 +83,8 @@ def test_hold_settings_in_ms_become_frames_and_are_checked():
 
 
 def test_the_command_on_a_tiny_dataset(tmp_path, test_models, capsys):
-    res = score_tiny_split(EE.main, tmp_path, test_models[0])
+    res = score_tiny_split(EE.main, tmp_path, test_models[0], ["--plot", str(tmp_path / "events.png")])
+    assert (tmp_path / "events.png").stat().st_size > 10_000
     assert res["takes"] == 2
     default = HoldConfig()
     for head in EV.EVENT_HEADS:
