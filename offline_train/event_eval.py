@@ -27,7 +27,8 @@ from typing import Any, cast
 
 import numpy as np
 
-from realtime.events import EVENT_HEADS, TOLERANCE_S, HoldConfig, changes, held
+from models import labels as L
+from realtime.events import EVENT_HEADS, TOLERANCE_S, HoldConfig, change_times, changes, held
 from realtime.onsets import onsets, score
 
 from . import split_scoring as SS
@@ -55,13 +56,14 @@ def head_config(head: str, hold_ms: float, onset_ms: float, window_ms: float) ->
                          f"{other}_ms": 0.0, f"{other}_onset_ms": 0.0})
 
 
-def score_head(takes: list, codes: list[np.ndarray], head: str, cfg: HoldConfig) -> dict:
-    """The events of ``head`` from per-take (T, 4) frame codes under ``cfg``, against the labels' changes."""
+def score_head(takes: list, codes: list[np.ndarray], truths: list[np.ndarray], head: str,
+               cfg: HoldConfig) -> dict:
+    """The events of ``head`` from per-take (T, 4) frame codes under ``cfg``, against the times of the
+    labels' changes (``truths``, per take)."""
     fps = takes[0].fps
     holds, fast, window = cfg.frames(fps)
     events = [changes(held(c, holds, fast, window, t.onsets), head)
               for c, t in zip(codes, takes, strict=True)]
-    truths = [(np.nonzero(changes(t.labels, head))[0] + 1) / fps for t in takes]
     s = score(events, truths, fps, tol=TOLERANCE_S)
     s["true_changes"] = s.pop("true_onsets")
     return {"hold_ms": getattr(cfg, f"{head}_ms"), "onset_ms": getattr(cfg, f"{head}_onset_ms"),
@@ -87,14 +89,15 @@ def main(argv=None) -> int:
                  "tolerance_s": TOLERANCE_S}
     for head in EVENT_HEADS:
         plain = PLAIN_MS[head]
+        truths = [change_times(t.labels, head, fps) for t in takes]
         r: dict[str, Any] = {
-            "raw": score_head(takes, codes, head, head_config(head, 0.0, 0.0, 0.0)),
-            "plain": score_head(takes, codes, head, head_config(head, plain, plain, 0.0)),
-            "held": score_head(takes, codes, head, head_config(
+            "raw": score_head(takes, codes, truths, head, head_config(head, 0.0, 0.0, 0.0)),
+            "plain": score_head(takes, codes, truths, head, head_config(head, plain, plain, 0.0)),
+            "held": score_head(takes, codes, truths, head, head_config(
                 head, getattr(default, f"{head}_ms"), getattr(default, f"{head}_onset_ms"),
                 default.onset_window_ms))}
         if a.tune:
-            r["tuned"] = sorted((score_head(takes, codes, head, head_config(head, *v))
+            r["tuned"] = sorted((score_head(takes, codes, truths, head, head_config(head, *v))
                                  for v in itertools.product(*TUNE_GRID.values())), key=lambda s: -s["f1"])
         res[head] = r
         for name in ("raw", "plain", "held"):
@@ -118,8 +121,6 @@ def plot_excerpt(take: SimpleNamespace, codes: np.ndarray, path: Path, cfg: Hold
     """The :data:`PLOT_SECONDS` of ``take`` with the most labelled changes: per event head, the labels, the
     frame codes and the held codes (their steps), the labelled changes and the events (marks), the heard
     onsets (lines)."""
-    from models import labels as L
-
     from .evaluate import _plt
 
     plt = _plt()

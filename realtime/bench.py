@@ -248,7 +248,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     eng = _engine(model, [], threads=threads, max_lag_s=None)
     prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
-    cpu = min(old) if pinned else -1
+    cpu = min(old) if pinned else -1  # not pinned: no CPU's counters (_cpu_times gives None)
     ticks: dict[str, list[int]] = {r: [0, 0] for r in RTF_RECEIVERS}  # softirq, all
     audio_s, wall = 0.0, 0.0
     polling = polling_out = None
@@ -267,11 +267,11 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                 warm.close()
                 eng.reset()
                 src = FileSource(DEMO_AUDIO, paced=False)
-                c0 = _cpu_times(cpu) if pinned else None
+                c0 = _cpu_times(cpu)
                 t0 = time.perf_counter()
                 eng.run(src.chunks(), flush=True)
                 took = time.perf_counter() - t0
-                c1 = _cpu_times(cpu) if pinned else None
+                c1 = _cpu_times(cpu)
                 if c0 is not None and c1 is not None:
                     ticks[receiver][0] += c1[SOFTIRQ] - c0[SOFTIRQ]
                     ticks[receiver][1] += sum(c1) - sum(c0)
@@ -397,7 +397,7 @@ def response_latency(model: Path) -> dict:
     win = int(RESPONSE_WINDOW_S * fps)
     bow_true = lab[:T, L.HEADS.index("bow")]
     bow_got = got["bow"][:T]
-    none_bow = len(L.CLASSES["bow"]) - 1
+    none_bow = L.NONE["bow"]
     delays_bow = []
     n_bow = already = 0
     for t in range(1, T):
@@ -428,9 +428,10 @@ def response_latency(model: Path) -> dict:
                 "p90_ms": float(np.percentile(d, 90)) if d else None}
 
     # the bow events sent (changes of the held bow), matched one to one with the labels' changes (±0.1 s)
-    ev = EV.changes(got["held"][:T], "bow")
-    bow_ev = ON.score([ev], [(np.nonzero(EV.changes(lab[:T], "bow"))[0] + 1) / fps], fps, tol=EV.TOLERANCE_S)
-    bow_sent = int(np.sum((bow_got[1:] != bow_got[:-1]) & (bow_got[1:] != none_bow)))
+    bow_ev = ON.score([EV.changes(got["held"][:T], "bow")], [EV.change_times(lab[:T], "bow", fps)], fps,
+                      tol=EV.TOLERANCE_S)
+    codes = np.stack([got[h] for h in L.HEADS], axis=1)[:T]
+    bow_sent = int(EV.changes(codes, "bow")[1:].sum())  # changes of the frame codes after the first frame
     return {"bow_change": {**summ(delays_bow, n_bow), "shown_before": already, "changes_sent": bow_sent,
                            "events_sent": bow_ev["events"], "labelled_changes": bow_ev["true_onsets"],
                            "precision": bow_ev["precision"], "recall": bow_ev["recall"], "f1": bow_ev["f1"],

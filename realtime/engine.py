@@ -134,9 +134,10 @@ class Engine:
     None. ``onsets``: the note-onset detector's settings (default
     :class:`realtime.onsets.OnsetConfig`). ``event_hold``: how long a new bow
     direction or string must hold before its change event, in general and
-    after a heard onset (default :class:`realtime.events.HoldConfig`). ``max_lag_s``: how stale a chunk may
-    be before it is skipped, unless the backlog can be answered within a few
-    frames (see the module docstring; None: never skip, for unpaced inference).
+    after a heard onset (default :class:`realtime.events.HoldConfig`).
+    ``max_lag_s``: how stale a chunk may be before it is skipped, unless the
+    backlog can be answered within a few frames (see the module docstring;
+    None: never skip, for unpaced inference).
     ``on_status``: called about once a second with this engine (the CLI's
     status line and the OSC status message).
     """

@@ -124,3 +124,9 @@ def changes(codes: np.ndarray, head: str) -> np.ndarray:
         out[0] = True
         out[1:] = c[1:] != c[:-1]
     return out & (c != L.NONE[head]) & (c >= 0)
+
+
+def change_times(codes: np.ndarray, head: str, fps: float) -> np.ndarray:
+    """The media times (s, the frame's end: (t + 1) / fps) of :func:`changes` — when its events are sent,
+    or, for labels, when the change they score against happened."""
+    return (np.nonzero(changes(codes, head))[0] + 1) / fps
