@@ -20,7 +20,7 @@ instant sample ``(t + 1) * hop`` arrives. :func:`frame_times` gives that instant
 
 :func:`logmel` (whole signal) and :class:`StreamingLogMel` (chunks of any size)
 share one per-frame kernel, so streaming equals offline to float rounding.
-numpy and librosa only: the engine imports this without torch.
+numpy, numba and librosa only: the engine imports this without torch.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import math
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 SAMPLE_RATE = 24_000
@@ -98,13 +99,12 @@ def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     """The periodic Hann window and the mel filterbank as its nonzero weights.
 
     The filterbank (n_mels, n_fft//2 + 1) is ~98 % zeros; kept sparse, a frame's
-    mel energies cost a 1 000-element gather and segment sums instead of a
-    0.5 MB matrix product (which also evicted the model's weights from the
-    cache on every frame). Returns the window and the nonzero entries in band
-    order as (parts, weights, starts) over the spectrum's interleaved real and
-    imaginary parts (see below), with where each band begins. A band with no
-    nonzero weight (possible for narrow low bands) gets one entry of weight 0,
-    so every band has a segment and sums to 0 energy.
+    mel energies cost ~500 multiply-adds instead of a 0.5 MB matrix product
+    (which also evicted the model's weights from the cache on every frame).
+    Returns the window and the nonzero entries in band order (compressed
+    rows): ``bins`` and ``weights`` of each, and ``starts`` (n_mels + 1,),
+    band ``b``'s entries being ``starts[b]:starts[b + 1]`` (none for a band
+    too narrow to hold a bin: its energy is 0).
     """
     import librosa  # deferred: the import costs ~1 s and only this needs it
 
@@ -112,25 +112,35 @@ def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     fb = librosa.filters.mel(
         sr=cfg.sample_rate, n_fft=cfg.n_fft, n_mels=cfg.n_mels, fmin=cfg.fmin, fmax=cfg.fmax
     ).astype(np.float64)
-    empty = np.all(fb == 0, axis=1)  # (n_mels,) bool
-    fb[empty, 0] = np.finfo(np.float64).tiny  # a placeholder nonzero, so that np.nonzero lists it
-    rows, bins = np.nonzero(fb)  # row-major: sorted by band, every band present
-    weights = np.where(empty[rows], 0.0, fb[rows, bins])
-    starts = np.searchsorted(rows, np.arange(cfg.n_mels))
-    # on the spectrum viewed as interleaved (re, im) floats, a bin's power is the sum of its two squares:
-    # each nonzero weight is listed twice, for its bin's real and imaginary parts
-    parts = np.stack([2 * bins, 2 * bins + 1], axis=1).ravel()
-    return window, parts, np.repeat(weights, 2), 2 * starts
+    rows, bins = np.nonzero(fb)  # row-major: sorted by band
+    starts = np.searchsorted(rows, np.arange(cfg.n_mels + 1))
+    return window, bins.astype(np.int64), fb[rows, bins], starts.astype(np.int64)
+
+
+@numba.njit(numba.void(numba.complex128[:, :], numba.int64[:], numba.float64[:], numba.int64[:],
+                       numba.float64, numba.float32[:, :]), cache=True, nogil=True)
+def _mel_log(spec, bins, weights, starts, floor, out):  # pragma: no cover - compiled
+    """out[f, b] = log(floor + Σ weights[j]·|spec[f, bins[j]]|²) over band b's entries (float64 sums)."""
+    for f in range(out.shape[0]):
+        for b in range(out.shape[1]):
+            s = 0.0
+            for j in range(starts[b], starts[b + 1]):
+                z = spec[f, bins[j]]
+                s += weights[j] * (z.real * z.real + z.imag * z.imag)
+            out[f, b] = math.log(s + floor)
 
 
 def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
-    """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel."""
-    window, parts, weights, starts = _analysis(cfg)
+    """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel.
+
+    The FFT is numpy's; power, mel bands and log are one compiled pass
+    (:func:`_mel_log`, numba): a frame costs ~10 µs of FFT and ~2 µs besides.
+    """
+    window, bins, weights, starts = _analysis(cfg)
     spec = np.fft.rfft(windows * window, axis=-1)  # (F, n_fft//2 + 1) complex128
-    sq = np.square(spec.view(np.float64))  # (F, 2·bins): re², im² side by side
-    mel = np.add.reduceat(sq[:, parts] * weights, starts, axis=1)  # (F, n_mels) mel power
-    mel += cfg.log_floor
-    return np.log(mel).astype(np.float32)
+    out = np.empty((len(windows), cfg.n_mels), np.float32)
+    _mel_log(spec, bins, weights, starts, float(cfg.log_floor), out)
+    return out
 
 
 def all_finite(a: np.ndarray) -> bool:

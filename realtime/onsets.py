@@ -25,9 +25,9 @@ from __future__ import annotations
 from array import array
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
-_sum = np.add.reduce  # one C call (ndarray.sum and mean add Python-level wrappers, per frame)
 SAME_ONSET_S = 0.03  # s, true note starts closer than this count as one onset (scoring)
 TOLERANCE_S = 0.05  # s, an event this close to a true onset matches it (scoring; the MIREX onset task's)
 
@@ -65,7 +65,6 @@ class OnsetDetector:
 
     def reset(self) -> None:
         self._prev: np.ndarray | None = None
-        self._diff: np.ndarray | None = None  # scratch
         self._hist = array("d", [0.0]) * self.cfg.history  # the recent flux, a ring
         self._i = 0  # frames pushed
         self._n = 0  # frames pushed since the stream started, or since the last gap
@@ -79,16 +78,14 @@ class OnsetDetector:
     def push(self, mel: np.ndarray) -> bool:
         prev, cfg, i = self._prev, self.cfg, self._i
         self._i = i + 1
-        if prev is None or self._diff is None:
-            self._prev, self._diff = np.array(mel, np.float32), np.empty(len(mel), np.float32)
+        if prev is None:
+            self._prev = np.array(mel, np.float32)
             self._above = False
             self._n = 0
             return False
         n_seen = self._n  # flux values since the (re)start, before this one
         self._n = n_seen + 1
-        rise = np.subtract(mel, prev, out=self._diff)
-        prev[...] = mel
-        flux = float(_sum(np.maximum(rise, 0.0, out=rise))) / len(rise)
+        flux = _rise(np.asarray(mel, np.float32), prev)
         hist = self._hist
         n = min(n_seen, cfg.history)  # the recent flux values (the first frame after a start has none)
         level = sum(hist[:n]) / n if n else 0.0
@@ -103,11 +100,26 @@ class OnsetDetector:
 
 def flux(mel: np.ndarray) -> np.ndarray:
     """(T,) spectral flux of a whole (T, n_mels) log-mel, as :class:`OnsetDetector` computes it (0 first)."""
-    m = np.asarray(mel, np.float32)  # float32 as the frames come (and as fast); sums per frame as push does
+    m = np.asarray(mel, np.float32)  # float32 as the frames come
     out = np.zeros(len(m))
     if len(m) > 1:
-        out[1:] = _sum(np.maximum(np.diff(m, axis=0), 0.0), axis=1).astype(np.float64) / m.shape[1]
+        prev = m[0].copy()
+        for t in range(1, len(m)):
+            out[t] = _rise(m[t], prev)
     return out
+
+
+@numba.njit(numba.float64(numba.float32[:], numba.float32[:]), cache=True, nogil=True)
+def _rise(mel, prev):  # pragma: no cover - compiled
+    """The flux of frame ``mel`` after ``prev``: the mean over bands of max(mel - prev, 0), summed in
+    float64; then ``prev`` becomes ``mel`` (one pass, one call per frame)."""
+    s = 0.0
+    for b in range(mel.shape[0]):
+        d = mel[b] - prev[b]
+        if d > 0.0:
+            s += d
+        prev[b] = mel[b]
+    return s / mel.shape[0]
 
 
 def pick(fx: np.ndarray, fps: float, cfg: OnsetConfig | None = None) -> np.ndarray:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from models.features import all_finite
@@ -97,8 +98,6 @@ class OneEuro:
         """Forget the filter state; the next sample is passed through and starts a new stream."""
         self._x: np.ndarray | None = None  # last output, float64
         self._dx: np.ndarray | None = None  # last smoothed speed, units/s
-        self._tmp: np.ndarray | None = None  # scratch of the same shape: one call allocates only its output
-        self._alpha: np.ndarray | None = None
         self._t: float | None = None  # last timestamp, s
 
     def __call__(self, x: np.ndarray, t: float | None = None) -> np.ndarray:
@@ -111,36 +110,51 @@ class OneEuro:
         if prev is not None and a.shape != prev.shape:
             raise ValueError(f"expected samples of shape {prev.shape} (as before), got {a.shape}; "
                              "call reset() to start a stream of another shape")
-        if not all_finite(a):
+        if prev is None and not all_finite(a):  # later samples: checked by the compiled update
             self.bad_frames += 1
-            if prev is None:
-                return a.astype(out_dtype, copy=True)
-            return prev.astype(out_dtype)
+            return a.astype(out_dtype, copy=True)
 
         dt = 1.0 / self.freq
-        if t is not None:
-            tf = float(t)
-            if self._t is not None and math.isfinite(tf) and tf > self._t:
-                dt = tf - self._t
+        tf = math.nan if t is None else float(t)
+        if self._t is not None and tf > self._t:  # False for NaN
+            dt = tf - self._t
+        dx = self._dx
+        if prev is None or dx is None:
+            self._x = a.astype(np.float64)
+            self._dx = np.zeros(a.shape)
             if math.isfinite(tf):
                 self._t = tf
-        dx, tmp, alpha = self._dx, self._tmp, self._alpha
-        if prev is None or dx is None or tmp is None or alpha is None:
-            self._x = a.astype(np.float64)
-            self._dx, self._tmp, self._alpha = (np.zeros(a.shape) for _ in range(3))
             return self._x.astype(out_dtype)
 
-        # the update of the module docstring, in place on the state (the same arithmetic as written there)
-        np.subtract(a, prev, out=tmp)  # x - x̂_prev
-        np.multiply(tmp, 1.0 / dt, out=alpha)  # dx (alpha's buffer as scratch)
-        alpha -= dx
-        alpha *= _alpha(self.d_cutoff, dt)
-        dx += alpha  # dx̂ = dx̂_prev + α_d · (dx - dx̂_prev)
-        np.abs(dx, out=alpha)
-        alpha *= self.beta
-        alpha += self.min_cutoff  # cutoff per element, Hz
-        alpha *= 2.0 * math.pi * dt  # r = dt / τ
-        np.divide(alpha, alpha + 1.0, out=alpha)  # α = r / (r + 1)
-        tmp *= alpha
-        prev += tmp  # x̂ = x̂_prev + α · (x - x̂_prev)
-        return prev.astype(out_dtype)
+        if a.dtype != np.float32:  # the compiled update takes float32 (the model's joints) or float64
+            a = a.astype(np.float64)
+        out = np.empty(a.shape, a.dtype)
+        if not _update(a.reshape(-1), prev.reshape(-1), dx.reshape(-1), dt, float(_alpha(self.d_cutoff, dt)),
+                       self.beta, self.min_cutoff, out.reshape(-1)):
+            self.bad_frames += 1  # a NaN or inf: the state is untouched, the last good output stands
+            return prev.astype(out_dtype)
+        if math.isfinite(tf):
+            self._t = tf
+        return out if out.dtype == out_dtype else out.astype(out_dtype)
+
+
+@numba.njit([numba.boolean(t[:], numba.float64[:], numba.float64[:], numba.float64, numba.float64,
+                           numba.float64, numba.float64, t[:]) for t in (numba.float32, numba.float64)],
+            cache=True, nogil=True)
+def _update(x, prev, dx, dt, alpha_d, beta, min_cutoff, out):  # pragma: no cover - compiled
+    """One step of the module docstring's update for every element, in place on the state (``prev``:
+    x̂, ``dx``: dx̂, float64), the new x̂ also written to ``out`` (the sample's dtype). False, with
+    nothing changed, if ``x`` has a NaN or inf."""
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    r_per_hz = 2.0 * math.pi * dt  # r = dt / τ = 2π·dt·cutoff
+    for i in range(x.shape[0]):
+        d = x[i] - prev[i]  # x - x̂_prev
+        dxi = dx[i] + alpha_d * (d / dt - dx[i])  # dx̂ = dx̂_prev + α_d · (dx - dx̂_prev)
+        dx[i] = dxi
+        r = r_per_hz * (min_cutoff + beta * abs(dxi))
+        p = prev[i] + (r / (r + 1.0)) * d  # x̂ = x̂_prev + α · (x - x̂_prev), α = r / (r + 1)
+        prev[i] = p
+        out[i] = p
+    return True

@@ -402,6 +402,9 @@ class _Source:
         raise NotImplementedError
 
 
+UNPACED_READ_BLOCKS = 16  # blocks decoded at once in unpaced replay (then handed over one by one)
+
+
 class FileSource(_Source):
     """Replay of an audio file, paced at wall-clock speed (like live input) or as fast as possible.
 
@@ -484,12 +487,14 @@ class FileSource(_Source):
             f"{', loop' if self.loop else ''}, {mode})"
         )
 
-    def _next_block(self) -> np.ndarray:
-        """The next block of the segment, looping if asked; (0, ch) at the end or when stopped."""
-        data = self._reader.read(self.block)
+    def _next_block(self, frames: int | None = None) -> np.ndarray:
+        """The next ``frames`` (default one block) of the segment, looping if asked; (0, ch) at the end
+        or when stopped."""
+        n = frames or self.block
+        data = self._reader.read(n)
         if data.shape[0] == 0 and self.loop and not self._stop.is_set():
             self._reader.rewind()
-            data = self._reader.read(self.block)
+            data = self._reader.read(n)
         self._frames_read += data.shape[0]
         return data
 
@@ -502,15 +507,26 @@ class FileSource(_Source):
             yield from self._unpaced_chunks()
 
     def _unpaced_chunks(self) -> Iterator[Chunk]:
+        """Chunks of ``block`` source frames (at the model rate), as live input gives them; decoded,
+        mixed to mono and resampled :data:`UNPACED_READ_BLOCKS` blocks at a time (one decoder and
+        resampler call instead of one per block: the same samples)."""
         assert self._resampler is not None
         t = time.perf_counter()
+        block = self.block
+        step = max(1, round(block * SAMPLE_RATE / self.samplerate))  # a block at the model rate
         while not self._stop.is_set():
-            data = self._next_block()
+            data = self._next_block(block * UNPACED_READ_BLOCKS)
             t = time.perf_counter()
             if data.shape[0] == 0:
                 break
             y = self._resampler(self._mono(data))
-            yield Chunk(y, t, self._out_time(self.start + self._frames_read / self.samplerate))
+            end = self._out_time(self.start + self._frames_read / self.samplerate)  # of y's last sample
+            n = len(y)
+            for s in range(0, n, step):
+                if self._stop.is_set():
+                    return
+                e = min(n, s + step)
+                yield Chunk(y[s:e], time.perf_counter(), end - (n - e) / SAMPLE_RATE)
         tail = self._resampler(np.zeros(0, np.float32), last=True)
         if tail.size:
             yield Chunk(tail, t, self._out_time(self.start + self._frames_read / self.samplerate))

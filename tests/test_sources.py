@@ -272,6 +272,25 @@ def test_sample_count_after_resampling(tmp_path):
     assert chunks[-1].media_time == pytest.approx(0.6, abs=1e-12)
 
 
+def test_unpaced_chunks_are_blocks_after_resampling(tmp_path):
+    """Unpaced replay decodes and resamples many blocks at once but hands them over block by block, as
+    live input does: each chunk is one block's share at the model rate, with its own media time."""
+    p = tmp_path / "s48.wav"
+    sf.write(p, sine(440, 48000, 1.0), 48000, subtype="FLOAT")
+    with FileSource(p, paced=False, block=256) as src:
+        y, chunks = collect(src)
+    sizes = np.array([len(c.samples) for c in chunks])
+    assert len(chunks) > 100 and sizes.max() == 128 and np.mean(sizes == 128) > 0.9  # a few shorter pieces
+    media = np.array([c.media_time for c in chunks])
+    np.testing.assert_allclose(np.diff(media), sizes[1:] / SAMPLE_RATE, atol=1e-9)
+    assert media[-1] == pytest.approx(1.0, abs=1e-12)
+    with FileSource(p, paced=False, low_latency=True) as one:  # the same samples as one block at a time
+        from realtime.sources import Resampler
+        r = Resampler(48000)
+        whole = np.concatenate([r(sine(440, 48000, 1.0)), r(np.zeros(0, np.float32), last=True)])
+        np.testing.assert_allclose(collect(one)[0], whole, atol=1e-6)
+
+
 def test_channel_selection(tmp_path):
     p = tmp_path / "st.wav"
     left, right = sine(1000, SAMPLE_RATE, 0.5, 0.5), sine(300, SAMPLE_RATE, 0.5, 0.25)
