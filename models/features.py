@@ -203,8 +203,14 @@ class StreamingLogMel:
         return len(self._buf) - (self.cfg.n_fft - self.cfg.hop)
 
     def push(self, chunk: np.ndarray) -> np.ndarray:
-        c = check_audio(chunk, "chunk")
-        buf = np.concatenate([self._buf, c])
+        """(n,) float samples → the (k, n_mels) frames they complete; :class:`FeatureError` for samples
+        that are not a finite mono float signal."""
+        return self.push_finite(check_audio(chunk, "chunk"))
+
+    def push_finite(self, chunk: np.ndarray) -> np.ndarray:
+        """:meth:`push` for (n,) float samples the caller has already checked to be finite (the engine
+        checks and repairs each chunk once)."""
+        buf = np.concatenate([self._buf, chunk])
         hop, n_fft = self.cfg.hop, self.cfg.n_fft
         k = (len(buf) - (n_fft - hop)) // hop
         if k <= 0:

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.features import StreamingLogMel, all_finite
+from models.features import FeatureError, StreamingLogMel, all_finite
 
 from .events import HeldState, HoldConfig
 from .onsets import OnsetConfig, OnsetDetector
@@ -219,10 +219,12 @@ class Engine:
             if stale and not self._can_catch_up(t_took - chunk.t_handover):
                 self._skip(len(samples))
             elif len(samples):
+                if samples.ndim != 1:
+                    raise FeatureError(f"chunk: expected mono audio of shape (N,), got shape {samples.shape}")
                 if not all_finite(samples):  # sources clean samples; this guards against any that do not
-                    samples = np.where(np.isfinite(samples), samples, 0.0)
+                    samples = np.where(np.isfinite(samples), samples, np.float32(0.0))
                 frames_before = st.frames
-                frames = self.features.push(samples)
+                frames = self.features.push_finite(samples)
                 if len(frames):
                     tail = self.features.pending_samples
                     self._answer(frames, chunk, t_took, tail)
@@ -257,6 +259,7 @@ class Engine:
     def _answer(self, mel: np.ndarray, chunk, t_took: float, tail_samples: int) -> None:
         out = self.stepper.step(mel)
         codes, conf = out.codes(), out.confidence()
+        code_rows = codes.tolist()  # plain ints for the held state (a numpy scalar per head is slower)
         k, hop, n = self.stepper.lookahead, self.hop, len(out)
         first_in = self.stepper.frames_in - n  # feature frame index of this call's first input frame
         if chunk is not None:
@@ -282,7 +285,7 @@ class Engine:
             heard = ring[(f_in - k) % (k + 1)]  # the onset decision of the frame it describes: k frames ago
             onset = heard or self._onset_pending
             frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand,
-                          hold(codes[i], heard))
+                          hold(code_rows[i], heard))
             self.current = frame
             stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))
