@@ -411,7 +411,8 @@ class FileSource(_Source):
     Args:
         path: the file (see :func:`decode_file` for the formats).
         paced: True: a replay thread hands blocks over at wall-clock pace through a ring;
-            False: blocks are read on demand, as fast as the consumer takes them.
+            False: blocks are handed over on demand, as fast as the consumer takes them (decoded
+            :data:`UNPACED_READ_BLOCKS` at a time).
         block: source frames per block.
         loop: start again at ``start`` at the end of the segment, forever (media time keeps counting).
         start: s into the file where replay begins.
