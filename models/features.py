@@ -99,7 +99,7 @@ def _analysis(cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     """The periodic Hann window and the mel filterbank as its nonzero weights.
 
     The filterbank (n_mels, n_fft//2 + 1) is ~98 % zeros; kept sparse, a frame's
-    mel energies cost ~500 multiply-adds instead of a 0.5 MB matrix product
+    mel energies cost ~1 000 multiply-adds instead of a 0.5 MB matrix product
     (which also evicted the model's weights from the cache on every frame).
     Returns the window and the nonzero entries in band order (compressed
     rows): ``bins`` and ``weights`` of each, and ``starts`` (n_mels + 1,),
@@ -149,14 +149,19 @@ def all_finite(a: np.ndarray) -> bool:
     return math.isfinite(a.sum()) or bool(np.isfinite(a).all())
 
 
+def check_mono(a: np.ndarray, what: str = "audio") -> np.ndarray:
+    """``a`` itself if it is one channel of samples (N,); :class:`FeatureError` if not."""
+    if a.ndim != 1:
+        raise FeatureError(f"{what}: expected mono audio of shape (N,), got shape {a.shape}")
+    return a
+
+
 def check_audio(audio: np.ndarray, what: str = "audio") -> np.ndarray:
     """Validate a mono signal and return it as float64 (N,).
 
     Raises :class:`FeatureError` for anything but a finite 1-D float signal.
     """
-    a = audio if isinstance(audio, np.ndarray) else np.asarray(audio)
-    if a.ndim != 1:
-        raise FeatureError(f"{what}: expected mono audio of shape (N,), got shape {a.shape}")
+    a = check_mono(audio if isinstance(audio, np.ndarray) else np.asarray(audio), what)
     if a.dtype.kind != "f":
         raise FeatureError(f"{what}: expected float samples in [-1, 1], got dtype {a.dtype}")
     a = a.astype(np.float64, copy=False)

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.features import FeatureError, StreamingLogMel, all_finite
+from models.features import StreamingLogMel, all_finite, check_mono
 
 from .events import HeldState, HoldConfig
 from .onsets import OnsetConfig, OnsetDetector
@@ -219,8 +219,7 @@ class Engine:
             if stale and not self._can_catch_up(t_took - chunk.t_handover):
                 self._skip(len(samples))
             elif len(samples):
-                if samples.ndim != 1:
-                    raise FeatureError(f"chunk: expected mono audio of shape (N,), got shape {samples.shape}")
+                check_mono(samples, "chunk")
                 if not all_finite(samples):  # sources clean samples; this guards against any that do not
                     samples = np.where(np.isfinite(samples), samples, np.float32(0.0))
                 frames_before = st.frames

@@ -525,7 +525,7 @@ class FileSource(_Source):
             n = len(y)
             for s in range(0, n, step):
                 if self._stop.is_set():
-                    return
+                    break  # and the outer loop ends too, as for a stop between reads
                 e = min(n, s + step)
                 yield Chunk(y[s:e], time.perf_counter(), end - (n - e) / SAMPLE_RATE)
         tail = self._resampler(np.zeros(0, np.float32), last=True)
