@@ -5,17 +5,75 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# the YTVF/TNUA annotations: ../shared/data beside the checkout, or SYNCVIOLIN_DATA (make test DATA=…)
-SHARED_DATA = Path(os.environ.get("SYNCVIOLIN_DATA") or REPO.parent / "shared" / "data")
+FIXTURES = REPO / "tests" / "fixtures"
+
+
+def _data_root() -> tuple[Path, str]:
+    """Where the external data sets are read from, and why: as ``make data`` and ``make test`` choose it."""
+    if os.environ.get("SYNCVIOLIN_DATA"):
+        return Path(os.environ["SYNCVIOLIN_DATA"]), os.environ.get("SYNCVIOLIN_DATA_FROM", "SYNCVIOLIN_DATA")
+    shared = REPO.parent / "shared" / "data"
+    if shared.is_dir():
+        return shared, "../shared/data beside the checkout"
+    return REPO / "data" / "sources", "data/sources (make fetch-data)"
+
+
+SHARED_DATA, DATA_FROM = _data_root()
+# .ci/run sets this: there the data sets are beside the checkout, and a test that would skip for want of
+# them fails instead, so that CI cannot pass by skipping.
+REQUIRE_DATA = os.environ.get("SYNCVIOLIN_REQUIRE_DATA", "") not in ("", "0")
+# what each data set is, by its folder under the data root
+DATA_SETS = {
+    "ytvf": "YTVF annotations",
+    "tnua": "TNUA annotations",
+    "real/iowa_violin": "the real Iowa violin notes",
+    "real/rooms": "the real room impulse responses",
+    "real/coler2011_violin": "the real Coler2011 violin phrases",
+}
+DATA_HINT = "run `make fetch-data` or pass DATA=…"
+
+
+def data_dir(name: str) -> Path:
+    """The folder of one external data set; the calling test skips with one clear reason when it is absent."""
+    path = SHARED_DATA / name
+    if not path.is_dir() or not any(path.iterdir()):
+        reason = f"{DATA_SETS[name]} not found at {path} (from {DATA_FROM}): {DATA_HINT}"
+        if REQUIRE_DATA:
+            pytest.fail(f"SYNCVIOLIN_REQUIRE_DATA is set and {reason}", pytrace=False)
+        pytest.skip(reason)
+    return path
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """The annotation data sets beside the checkout (../shared/data); every developer and CI has them."""
-    if not (SHARED_DATA / "ytvf").is_dir():
-        raise FileNotFoundError(f"expected the YTVF/TNUA data at {SHARED_DATA} (see ../shared/README.md; "
-                                "elsewhere: make test DATA=/path/to/data)")
+    """The data root (../shared/data, DATA, or data/sources) with the YTVF and TNUA annotations in it."""
+    data_dir("ytvf")
+    data_dir("tnua")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def ytvf_dir() -> Path:
+    return data_dir("ytvf")
+
+
+@pytest.fixture(scope="session")
+def tnua_dir() -> Path:
+    return data_dir("tnua")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Close with what was skipped for want of data, and how to get it."""
+    counts: dict[str, int] = {}
+    for report in terminalreporter.stats.get("skipped", []):
+        reason = str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else ""
+        if DATA_HINT in reason:
+            reason = reason.removeprefix("Skipped: ")
+            counts[reason] = counts.get(reason, 0) + 1
+    if counts:
+        terminalreporter.section("skipped for want of external data")
+        for reason, n in counts.items():
+            terminalreporter.write_line(f"{n} test(s): {reason}")
 
 
 def export_test_model(path: Path, k: int = 0, seed: int = 0, feat=None, mel_mean=None) -> Path:

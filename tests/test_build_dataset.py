@@ -1,16 +1,19 @@
-"""The dataset builder end to end on real YTVF pieces, and the motion invariants on what it built."""
+"""The dataset builder end to end on real YTVF pieces and on the hand-written fixture pieces, and the motion
+invariants on what it built."""
 
 import json
 import shutil
 
 import numpy as np
 import pytest
+from conftest import FIXTURES
 from scipy.stats import spearmanr
 
 from models import labels as L
 from models import skeleton as S
 from models.features import FeatureConfig, logmel
 from offline_train import build_dataset as B
+from offline_train.readers import read_ytvf
 
 
 @pytest.fixture(scope="session")
@@ -22,31 +25,46 @@ def built(shared_data, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def built_fixture(tmp_path_factory):
+    """The three hand-written YTVF fixture pieces (tests/fixtures/ytvf): one per split, a few seconds."""
+    out = tmp_path_factory.mktemp("ds_fixture")
+    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "builtin", "--seed", "7"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(params=["built", "built_fixture"])
+def build(request):
+    """Each build in turn: the real YTVF pieces (skipped without the data) and the fixture pieces."""
+    return request.getfixturevalue(request.param)
+
+
 def _files(out):
     return sorted(out.glob("*/*.npz"))
 
 
-def test_layout_and_summary(built):
-    files = _files(built)
+def test_layout_and_summary(build):
+    files = _files(build)
     splits = {f.parent.name for f in files}
     assert splits == {"train", "validation", "test"}
-    summary = json.loads((built / "summary.json").read_text())
+    summary = json.loads((build / "summary.json").read_text())
     assert summary["pieces"] == 3 and summary["performances"] == len(files)
     assert summary["skipped"] == 0
-    assert not list(built.glob("*/.*.tmp"))
+    assert not list(build.glob("*/.*.tmp"))
     # split by piece: one piece never in two splits
     owner = {}
     for f in files:
         with np.load(f) as z:
             assert owner.setdefault(str(z["piece"]), f.parent.name) == f.parent.name
     # the test piece carries held-out performer and sound takes
-    test_perf = {str(np.load(f)["performer"]) for f in built.glob("test/*.npz")}
-    train_perf = {str(np.load(f)["performer"]) for f in built.glob("train/*.npz")}
+    test_perf = {str(np.load(f)["performer"]) for f in build.glob("test/*.npz")}
+    train_perf = {str(np.load(f)["performer"]) for f in build.glob("train/*.npz")}
     assert test_perf - train_perf
 
 
-def test_file_contract(built):
-    for f in _files(built):
+def test_file_contract(build):
+    for f in _files(build):
         with np.load(f) as z:
             audio, sr, fps = z["audio"], int(z["sr"]), int(z["fps"])
             T = len(z["mel"])
@@ -94,9 +112,9 @@ def _invariants(z):
     return bone_dev, speed, agree, rho_elbow, rho_pos
 
 
-def test_motion_invariants_on_every_built_piece(built):
+def test_motion_invariants_on_every_built_piece(build):
     defined = {"string": 0, "position": 0}
-    for f in _files(built):
+    for f in _files(build):
         with np.load(f) as z:
             bone_dev, speed, agree, rho_elbow, rho_pos = _invariants(z)
         assert bone_dev <= 1e-4, f"{f.name}: bone length varies by {bone_dev * 1000:.3f} mm"
@@ -109,8 +127,26 @@ def test_motion_invariants_on_every_built_piece(built):
             defined["position"] += 1
             assert rho_pos <= -0.3, f"{f.name}: wrist-shoulder distance vs position rho = {rho_pos:.2f}"
     # the first three YTVF pieces use all four strings and (but for the Minuet, in 1st position only)
-    # several positions, so both correlations are checked on real pieces
+    # several positions, so both correlations are checked on real pieces; each fixture piece crosses
+    # strings and leaves the 1st position
     assert defined["string"] >= 3 and defined["position"] >= 2, defined
+
+
+def test_fixture_build_plays_every_annotated_note(built_fixture):
+    """Each fixture take holds every note of its file, as annotated, and the reader's repairs."""
+    files = _files(built_fixture)
+    assert len(files) == 5  # three pieces, the test piece with its two held-out takes
+    cols = list(B.NOTE_COLUMNS)
+    for f in files:
+        with np.load(f) as z:
+            piece = read_ytvf(FIXTURES / "ytvf" / f"{z['name']}.csv")
+            notes, repairs = z["notes"], json.loads(str(z["repairs"]))
+        assert repairs == piece.meta["repairs"] and repairs, f.name
+        placed = notes[:, [cols.index(c) for c in ("pitch", "string", "position", "finger")]]
+        written = [(n.pitch, n.string, n.position, n.finger) for n in piece.notes]
+        assert sorted(map(tuple, placed.tolist())) == sorted(written), f.name
+        assert np.sum(notes[:, cols.index("bow")] == -1) == sum(n.pizz for n in piece.notes), f.name
+        assert np.all(np.diff(notes[:, cols.index("start_s")]) >= 0)
 
 
 def test_split_is_deterministic_and_by_piece():
@@ -125,10 +161,12 @@ def test_split_is_deterministic_and_by_piece():
         assert got.count("train") > got.count("test")
 
 
-def test_bad_csv_is_skipped_and_counted(shared_data, tmp_path, capsys):
+def test_bad_csv_is_skipped_and_counted(tmp_path, capsys):
     src = tmp_path / "ytvf"
     src.mkdir()
-    shutil.copy(shared_data / "ytvf" / "Gluck Melodie.csv", src / "Gluck Melodie.csv")
+    # third of the four files by name: with seed 0 the test piece, so its two extra takes are not of a bad
+    # file and each bad file is skipped once
+    shutil.copy(FIXTURES / "ytvf" / "Nocturne in G.csv", src / "Nocturne in G.csv")
     (src / "Broken.csv").write_text("pitch,bars,start,duration,string,position,finger,bowing,harmonic\n"
                                     "76,1,0,1,3,1,1,1,\n77,1,one,1,3,1,2,2,\n")
     (src / "Empty.csv").write_text("pitch,bars,start,duration,string,position,finger,bowing,harmonic\n")
@@ -154,7 +192,7 @@ def test_bad_settings_are_clear_errors(tmp_path, capsys):
         B.main(["--out", str(tmp_path / "o")])  # no source at all
 
 
-def test_missing_fluidsynth_is_a_clear_error_before_any_work(shared_data, tmp_path, capsys, monkeypatch):
+def test_missing_fluidsynth_is_a_clear_error_before_any_work(tmp_path, capsys, monkeypatch):
     import offline_train.render as R
 
     def no_library(renderer=None):
@@ -162,7 +200,7 @@ def test_missing_fluidsynth_is_a_clear_error_before_any_work(shared_data, tmp_pa
 
     monkeypatch.setattr(R, "available_sounds", no_library)
     out = tmp_path / "o"
-    rc = B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--renderer", "fluidsynth"])
+    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "fluidsynth"])
     assert rc == 2
     err = capsys.readouterr().err
     assert "--renderer fluidsynth" in err and "libfluidsynth3" in err

@@ -1,4 +1,5 @@
-"""Fingering/bowing planner: physical consistency, kept annotations, bowing rules, real-data agreement."""
+"""Fingering/bowing planner: physical consistency, kept annotations, bowing rules, agreement with the real
+annotations and with the hand-written fixture files."""
 
 from __future__ import annotations
 
@@ -8,9 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import FIXTURES
 
 from models import labels as L
 from offline_train import planner as P
+from offline_train.readers import list_tnua, list_ytvf, read_tnua, read_ytvf
 from offline_train.score import Note, Piece, PieceError
 
 # ------------------------------------------------------------------ helpers ---
@@ -330,3 +333,68 @@ def test_agreement_with_ytvf_violinists(shared_data):
     assert n_total > 14000
     assert acc[0] >= 0.74 and acc[1] >= 0.48 and acc[2] >= 0.53 and acc[3] >= 0.43, acc
     assert (acc > base_acc).all(), (acc, base_acc)
+
+
+# ------------------------------------------------------------- fixture annotations ---
+def _fixture_ytvf() -> list[Piece]:
+    return [read_ytvf(p) for p in list_ytvf(FIXTURES / "ytvf")]
+
+
+def _fixture_tnua() -> list[Piece]:
+    return [read_tnua(p) for p in list_tnua(FIXTURES / "tnua")]
+
+
+def test_candidate_model_covers_the_fixture_annotations():
+    """Every placement of the hand-written fixtures, as the readers give it (repaired), is a candidate."""
+    ok = total = 0
+    for pc in _fixture_ytvf() + _fixture_tnua():
+        o, t = _coverage(pc.notes)
+        ok, total = ok + o, total + t
+    assert total >= 150
+    assert ok == total, f"candidate model covers {ok} of {total} fixture placements"
+    # what the Dance's row 6 writes before the reader repairs it (66 on the E string) is not one
+    assert (L.E, 4, 2) not in P.fingering_candidates(66) and (L.G, 4, 2) in P.fingering_candidates(66)
+
+
+def test_agreement_with_the_fixture_ytvf_fingering():
+    """Plan the fixture YTVF pieces with their fingering removed; compare note by note with the files.
+
+    Measured: string 0.724, position 0.839, finger 0.713, all 0.667 on 87 notes.
+    """
+    hits = np.zeros(4)
+    n_total = 0
+    for ref in _fixture_ytvf():
+        bare = Piece(ref.name, "ytvf", [n.copy(string=None, position=None, finger=None) for n in ref.notes],
+                     meta=ref.meta)
+        out = P.plan(bare)
+        assert out.complete() and out.meta["planned"]["finger"] == len(ref.notes)
+        for n, r in zip(out.notes, ref.notes, strict=True):
+            assert (n.slurred, n.pizz) == (r.slurred, r.pizz) and r.bow in (None, n.bow), r.where  # bows kept
+            if not n.harmonic:
+                assert (n.string, n.position, n.finger) in P.fingering_candidates(n.pitch), n
+        a = P.fingering_agreement(out, ref)
+        hits += np.array([a["string"], a["position"], a["finger"], a["all"]]) * a["n"]
+        n_total += a["n"]
+    acc = hits / n_total
+    print(f"YTVF fixtures, {n_total} notes: planner {np.round(acc, 4)}")
+    assert n_total >= 80
+    assert acc[0] >= 0.70 and acc[1] >= 0.80 and acc[2] >= 0.68 and acc[3] >= 0.62, acc
+
+
+def test_fixture_tnua_unknowns_are_planned_and_annotations_kept():
+    """The TNUA fixtures leave some strings and positions open: the plan fills those and keeps the rest."""
+    n_open = 0
+    for ref in _fixture_tnua():
+        out = P.plan(ref, seed=1)
+        assert out.complete()
+        missing = {f: sum(getattr(n, f) is None for n in ref.notes) for f in ("string", "position", "finger")}
+        assert {f: out.meta["planned"][f] for f in missing} == missing, ref.name
+        assert out.meta["planned"]["bow"] == len(ref.notes)  # TNUA has no bowing
+        for n, r in zip(out.notes, ref.notes, strict=True):
+            for f in ("string", "position", "finger"):
+                if getattr(r, f) is not None:
+                    assert getattr(n, f) == getattr(r, f), (r.where, f)
+            assert (n.string, n.position, n.finger) in P.fingering_candidates(n.pitch), n
+        n_open += missing["string"] + missing["position"]
+    # vio3_minuet row 7 (position) and row 9 (string, position), vio3_gavotte row 3 (position)
+    assert n_open == 4

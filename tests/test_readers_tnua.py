@@ -1,4 +1,5 @@
-"""TNUA reader: every real file, agreement between the ten annotators, and synthetic files."""
+"""TNUA reader: every real file, agreement between the ten annotators, the hand-written fixture files,
+and synthetic files."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import re
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import FIXTURES
 
 from models import labels as L
 from offline_train.readers import list_tnua, read_tnua, tnua_piece_groups
@@ -14,7 +15,7 @@ from offline_train.readers.tnua import COLUMNS
 from offline_train.readers.ytvf import STANDARD_METERS_BEATS, TIME_TOL_BEATS
 from offline_train.score import Piece, PieceError
 
-TNUA_DIR = SHARED_DATA / "tnua"
+FIXTURE_DIR = FIXTURES / "tnua"  # hand-written files in the TNUA layout (tests/fixtures/README.md)
 HEADER = ",".join(COLUMNS)
 PIECES = ("bach2", "beeth1", "beeth2_1", "beeth2_2", "elgar", "flower", "mend1", "mend2", "mend3",
           "mozart1", "mozart2_1", "mozart2_2")
@@ -22,44 +23,49 @@ PIECES = ("bach2", "beeth1", "beeth2_1", "beeth2_2", "elgar", "flower", "mend1",
 
 # ----------------------------------------------------------------------------- real files
 @pytest.fixture(scope="module")
-def real() -> dict[str, list[Piece]]:
-    return {k: [read_tnua(p) for p in v] for k, v in tnua_piece_groups(TNUA_DIR).items()}
+def real(tnua_dir) -> dict[str, list[Piece]]:
+    return {k: [read_tnua(p) for p in v] for k, v in tnua_piece_groups(tnua_dir).items()}
 
 
-def test_groups_are_twelve_pieces_by_ten_violinists():
-    groups = tnua_piece_groups(TNUA_DIR)
+def test_groups_are_twelve_pieces_by_ten_violinists(tnua_dir):
+    groups = tnua_piece_groups(tnua_dir)
     assert tuple(groups) == PIECES
     for piece, files in groups.items():
         assert [p.name for p in files] == [f"vio{i}_{piece}.csv" for i in range(1, 11)]
-    files = list_tnua(TNUA_DIR)
+    files = list_tnua(tnua_dir)
     assert len(files) == 120 and files == sorted(files)
+
+
+def _check_piece(pc: Piece, piece: str, annotator: int) -> None:
+    assert pc.name == f"vio{annotator}_{piece}" and pc.source == "tnua"
+    assert pc.meta["piece"] == piece and pc.meta["annotator"] == annotator
+    onsets = np.array([n.onset for n in pc.notes])
+    assert onsets[0] == 0 and np.all(np.diff(onsets) >= 0)
+    for n in pc.notes:
+        assert n.duration > 0
+        assert n.bow is None and not n.slurred and not n.pizz and n.harmonic == 0
+        assert n.string is None or 0 <= n.string <= 3
+        assert n.position is None or 0 <= n.position < L.N_POSITIONS
+        assert n.finger is None or 0 <= n.finger <= 4
+        assert L.VIOLIN_LOWEST_MIDI <= n.pitch <= L.VIOLIN_HIGHEST_MIDI
+        if n.string is not None:
+            assert n.pitch >= L.OPEN_STRING_MIDI[n.string]
+        assert re.fullmatch(rf"{re.escape(pc.name)}\.csv row \d+", n.where)
+    lengths = set(pc.meta["bar_lengths"].values())
+    assert lengths <= set(STANDARD_METERS_BEATS), (pc.name, lengths)
+    # one string sounds one note at a time (notes sharing an onset aside)
+    for s in range(4):
+        on = [n for n in pc.notes if n.string == s]
+        for a, b in zip(on, on[1:], strict=False):
+            if b.onset > a.onset + TIME_TOL_BEATS:
+                assert a.end <= b.onset + TIME_TOL_BEATS, (a.where, b.where)
 
 
 def test_every_real_file_is_sane(real):
     for piece, takes in real.items():
         for i, pc in enumerate(takes, start=1):
-            assert pc.name == f"vio{i}_{piece}" and pc.source == "tnua"
-            assert pc.meta["piece"] == piece and pc.meta["annotator"] == i
-            onsets = np.array([n.onset for n in pc.notes])
-            assert onsets[0] == 0 and np.all(np.diff(onsets) >= 0)
-            for n in pc.notes:
-                assert n.duration > 0
-                assert n.bow is None and not n.slurred and not n.pizz and n.harmonic == 0
-                assert n.string is None or 0 <= n.string <= 3
-                assert n.position is None or 0 <= n.position < L.N_POSITIONS
-                assert n.finger is None or 0 <= n.finger <= 4
-                assert L.VIOLIN_LOWEST_MIDI <= n.pitch <= L.VIOLIN_HIGHEST_MIDI
-                if n.string is not None:
-                    assert n.pitch >= L.OPEN_STRING_MIDI[n.string]
-                assert re.fullmatch(rf"{re.escape(pc.name)}\.csv row \d+", n.where)
-            lengths = set(pc.meta["bar_lengths"].values())
-            assert lengths <= set(STANDARD_METERS_BEATS), (pc.name, lengths)
+            _check_piece(pc, piece, i)
             assert 100 <= pc.meta["total_beats"] <= 1300, pc.name
-            for s in range(4):
-                on = [n for n in pc.notes if n.string == s]
-                for a, b in zip(on, on[1:], strict=False):
-                    if b.onset > a.onset + TIME_TOL_BEATS:
-                        assert a.end <= b.onset + TIME_TOL_BEATS, (a.where, b.where)
 
 
 def test_the_ten_annotators_agree_on_the_timeline(real):
@@ -95,6 +101,90 @@ def test_meter_sections_and_double_stops(real):
     assert b22[0] == 4.0 and b22[max(b22)] == 3.0  # a 4/4 opening, then 3/4
     assert all(t.meta["double_stops"] > 0 for t in real["beeth2_2"])
     assert all(t.meta["double_stops"] == 0 for t in real["bach2"])
+
+
+# ----------------------------------------------------------------------------- fixture files
+@pytest.fixture(scope="module")
+def fixture_takes() -> dict[str, list[Piece]]:
+    return {k: [read_tnua(p) for p in v] for k, v in tnua_piece_groups(FIXTURE_DIR).items()}
+
+
+def _placements(pc: Piece) -> dict[int, tuple]:
+    return {int(n.where.rsplit(" ", 1)[1]): (n.string, n.position, n.finger) for n in pc.notes}
+
+
+def test_fixture_groups_are_two_pieces_by_three_violinists():
+    groups = tnua_piece_groups(FIXTURE_DIR)
+    assert tuple(groups) == ("gavotte", "minuet")
+    for piece, files in groups.items():
+        assert [p.name for p in files] == [f"vio{i}_{piece}.csv" for i in range(1, 4)]
+    files = list_tnua(FIXTURE_DIR)
+    assert len(files) == 6 and files == sorted(files)
+
+
+def test_every_fixture_file_is_sane(fixture_takes):
+    for piece, takes in fixture_takes.items():
+        assert len(takes) == 3
+        for i, pc in enumerate(takes, start=1):
+            _check_piece(pc, piece, i)
+            assert pc.meta["rows"] == len(pc.notes)
+
+
+def test_fixture_annotators_agree_on_the_timeline(fixture_takes):
+    for piece, takes in fixture_takes.items():
+        timelines = {tuple((n.pitch, n.onset, n.duration) for n in t.notes) for t in takes}
+        assert len(timelines) == 1, piece
+        assert len({(t.meta["bars"], t.meta["total_beats"], t.meta["common_bar_beats"]) for t in takes}) == 1
+    minuet, gavotte = fixture_takes["minuet"][0].meta, fixture_takes["gavotte"][0].meta
+    # minuet: 3/4, a one-beat pickup written with start -1; gavotte: 4/4, a half-bar pickup (start -2)
+    assert minuet["bars"] == 5 and minuet["total_beats"] == 16.0
+    assert set(minuet["bar_lengths"].values()) == {3.0} and minuet["bar_onsets"][:2] == [1.0, 4.0]
+    assert gavotte["bars"] == 6 and gavotte["total_beats"] == 24.0
+    assert set(gavotte["bar_lengths"].values()) == {4.0} and gavotte["bar_onsets"][:2] == [2.0, 6.0]
+
+
+def test_fixture_bar_after_a_one_note_bar(fixture_takes):
+    # gavotte bar 3 is one whole note (row 11), bar 4 opens on beat 0 with a double stop (rows 12, 13):
+    # vio1/vio2 play the whole note on the A string (a repeated start on one string opens the bar),
+    # vio3 on the D string (the other duration opens it)
+    takes = fixture_takes["gavotte"]
+    assert [_placements(t)[11][0] for t in takes] == [L.A, L.A, L.D]
+    for t in takes:
+        on = {n.where.rsplit(" ", 1)[1]: n.onset for n in t.notes}
+        assert on["11"] == t.meta["bar_onsets"][2] and on["12"] == on["13"] == t.meta["bar_onsets"][3]
+        assert t.meta["double_stops"] == 3
+    assert all(t.meta["double_stops"] == 2 for t in fixture_takes["minuet"])
+
+
+def test_fixture_quirks_are_repaired_and_recorded(fixture_takes):
+    rep = {t.name: t.meta["repairs"] for takes in fixture_takes.values() for t in takes}
+    assert rep["vio1_minuet"] == rep["vio1_gavotte"] == rep["vio2_minuet"] == []
+    assert rep["vio2_gavotte"] == ["vio2_gavotte.csv row 2: pitch 67 on the A string with position 1 "
+                                   "finger 3 → D string"]
+    assert [r.split(":")[0] for r in rep["vio3_minuet"]] == ["vio3_minuet.csv row 8", "vio3_minuet.csv row 9"]
+    assert "string unknown; A from pitch 73" in rep["vio3_minuet"][0]
+    assert "string 0 (unknown) → string left to the planner" in rep["vio3_minuet"][1]
+    assert [r.split(":")[0] for r in rep["vio3_gavotte"]] == ["vio3_gavotte.csv row 3",
+                                                             "vio3_gavotte.csv row 12"]
+    m3, g3 = _placements(fixture_takes["minuet"][2]), _placements(fixture_takes["gavotte"][2])
+    assert m3[7] == (L.A, None, 0)  # position 0 → None
+    assert m3[8] == (L.A, 0, 2)  # string 0, but only the A string has 73 under the 2nd finger in 1st position
+    assert m3[9] == (None, None, 3)  # string and position 0: nothing to infer from
+    assert g3[3] == (L.A, None, 0) and g3[12] == (L.A, 0, 1)
+    assert _placements(fixture_takes["gavotte"][1])[2] == (L.D, 0, 3)
+
+
+def test_fixture_annotators_differ_in_fingering(fixture_takes):
+    def differ(a: Piece, b: Piece) -> list[int]:
+        pa, pb = _placements(a), _placements(b)
+        return sorted(r for r in pa if pa[r] != pb[r])
+
+    v1, v2, v3 = fixture_takes["minuet"]
+    assert differ(v1, v2) == [3, 9, 10, 11]  # vio2: the E open, then bar 3 in 3rd position on the A string
+    assert {_placements(v2)[r][:2] for r in (9, 10, 11)} == {(L.A, 2)}
+    assert differ(v1, v3) == [7, 9]  # vio3: the position or string not given
+    g1, g2, g3 = fixture_takes["gavotte"]
+    assert differ(g1, g2) == [8, 9, 10, 11] and differ(g1, g3) == [3, 11]
 
 
 # ----------------------------------------------------------------------------- synthetic files

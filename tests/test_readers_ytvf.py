@@ -1,4 +1,5 @@
-"""YTVF reader: every real file, the known quirks, and synthetic files for each rule and error."""
+"""YTVF reader: every real file, the known quirks, the hand-written fixture files, and synthetic files
+for each rule and error."""
 
 from __future__ import annotations
 
@@ -7,26 +8,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
+from conftest import FIXTURES
 
 from models import labels as L
 from offline_train.readers import list_ytvf, read_ytvf
 from offline_train.readers.ytvf import COLUMNS, STANDARD_METERS_BEATS, TIME_TOL_BEATS
-from offline_train.score import Piece, PieceError
+from offline_train.score import Note, Piece, PieceError
 
-YTVF_DIR = SHARED_DATA / "ytvf"
+FIXTURE_DIR = FIXTURES / "ytvf"  # hand-written files in the YTVF layout (tests/fixtures/README.md)
 HEADER = ",".join(COLUMNS)
 
 
 # ----------------------------------------------------------------------------- real files
 @pytest.fixture(scope="module")
-def real() -> dict[str, Piece]:
-    files = list_ytvf(YTVF_DIR)
+def real(ytvf_dir) -> dict[str, Piece]:
+    files = list_ytvf(ytvf_dir)
     return {p.stem: read_ytvf(p) for p in files}
 
 
-def test_lists_the_24_pieces_sorted_csv_only():
-    files = list_ytvf(YTVF_DIR)
+def test_lists_the_24_pieces_sorted_csv_only(ytvf_dir):
+    files = list_ytvf(ytvf_dir)
     assert len(files) == 24
     assert files == sorted(files)
     assert all(p.suffix == ".csv" for p in files)
@@ -121,6 +122,108 @@ def test_double_stops_counted(real):
         assert ds[name] > 0, name
     assert ds["Ave Maria"] == 0 and ds["Beautiful Rosmarin"] == 0
     assert ds["Four seasons winter mvt1"] == 289
+
+
+# ----------------------------------------------------------------------------- fixture files
+@pytest.fixture(scope="module")
+def fixture_pieces() -> dict[str, Piece]:
+    return {p.stem: read_ytvf(p) for p in list_ytvf(FIXTURE_DIR)}
+
+
+def _by_row(pc: Piece) -> dict[int, Note]:
+    return {int(n.where.rsplit(" ", 1)[1]): n for n in pc.notes}
+
+
+def test_fixture_folder_lists_three_pieces():
+    names = [p.name for p in list_ytvf(FIXTURE_DIR)]
+    assert names == ["Dance in D.csv", "Nocturne in G.csv", "Waltz in A.csv"]
+
+
+def test_every_fixture_file_is_sane(fixture_pieces):
+    assert len(fixture_pieces) == 3
+    for name, pc in fixture_pieces.items():
+        assert pc.name == name and pc.source == "ytvf"
+        _check_piece(pc)
+        m = pc.meta
+        assert m["rows"] == len(pc.notes)
+        bars = dict(m["bar_lengths"])
+        if m["pickup_bar_beats"] is not None:
+            assert bars.pop(min(bars)) == m["pickup_bar_beats"] < m["common_bar_beats"]
+        assert set(bars.values()) <= set(STANDARD_METERS_BEATS), name
+        assert 0 < sum(n.slurred for n in pc.notes) < len(pc.notes), name
+        assert m["bar_onsets"] == sorted(m["bar_onsets"]) and m["bar_onsets"][-1] <= m["total_beats"]
+
+
+def test_fixture_bar_lengths(fixture_pieces):
+    waltz, dance, noct = (fixture_pieces[k].meta for k in ("Waltz in A", "Dance in D", "Nocturne in G"))
+    # 3/4 with a one-beat pickup written at beat 2 of bar 1: bar 1 is a full bar, its downbeat left out
+    assert waltz["bar_lengths"] == dict.fromkeys(range(1, 10), 3.0)
+    assert waltz["pickup_bar_beats"] is None and waltz["bar_onsets"][:3] == [1.0, 4.0, 7.0]
+    assert waltz["total_beats"] == 25.0
+    # 3/4, a four-bar 4/4 passage (bars 4-7), 3/4 again
+    assert dance["common_bar_beats"] == 3.0 and dance["meter_runs"] == []
+    assert [dance["bar_lengths"][b] for b in range(1, 11)] == [3] * 3 + [4] * 4 + [3] * 3
+    assert dance["bar_onsets"][3:5] == [9.0, 13.0] and dance["total_beats"] == 33.0
+    # 4/4 with a pickup of two eighths written as a short first bar
+    assert noct["pickup_bar_beats"] == 1.0 and noct["bar_lengths"][1] == 1.0
+    assert set(noct["bar_lengths"].values()) == {1.0, 4.0} and noct["common_bar_beats"] == 4.0
+    assert noct["bar_onsets"][:3] == [0.0, 1.0, 5.0]
+
+
+def test_fixture_repairs_are_recorded_with_file_and_row(fixture_pieces):
+    noct = fixture_pieces["Nocturne in G"]
+    rep = noct.meta["repairs"]
+    assert len(rep) == 3
+    assert rep[0].startswith("Nocturne in G.csv row 6: bowing 0 (undocumented)")
+    assert rep[1].startswith("Nocturne in G.csv row 11: harmonic 3 (undocumented)")
+    assert rep[2].startswith("Nocturne in G.csv row 14: position 14 is above")
+    by = _by_row(noct)
+    assert by[6].bow is None and not by[6].slurred
+    assert by[11].harmonic == 2 and by[11].pitch > L.VIOLIN_HIGHEST_MIDI  # artificial: above the fingerboard
+    assert by[14].position == L.N_POSITIONS - 1
+    # a G-string passage (5th position) with one note written on the E string
+    dance = fixture_pieces["Dance in D"]
+    assert dance.meta["repairs"] == ["Dance in D.csv row 6: pitch 66 on the E string with position 5 "
+                                     "finger 2 → G string"]
+    assert {(n.string, n.position) for r, n in _by_row(dance).items() if r in (5, 6, 7)} == {(L.G, 4)}
+
+
+def test_fixture_tied_note_is_moved_back(fixture_pieces):
+    waltz = fixture_pieces["Waltz in A"]
+    (rep,) = waltz.meta["repairs"]
+    assert rep.startswith("Waltz in A.csv row 11: bar 5 beat 2 lies after bar 5 beat 0.5 (row 12)")
+    assert rep.endswith("tied over the barline → bar 4")
+    by = _by_row(waltz)
+    bar4 = waltz.meta["bar_onsets"][2]
+    assert by[11].onset == pytest.approx(bar4 + 2)  # beat 2 of bar 4, held 1.5 beats over the barline
+    assert by[11].end == pytest.approx(by[12].onset) == pytest.approx(bar4 + 3.5)
+    assert by[10].onset < by[11].onset < by[12].onset
+
+
+def test_fixture_double_stops_pizz_harmonics_and_slurs(fixture_pieces):
+    ds = {k: v.meta["double_stops"] for k, v in fixture_pieces.items()}
+    assert ds == {"Dance in D": 4, "Nocturne in G": 1, "Waltz in A": 0}
+    dance = _by_row(fixture_pieces["Dance in D"])
+    assert [r for r, n in sorted(dance.items()) if n.pizz] == [31, 32, 33]
+    assert all(dance[r].bow is None and not dance[r].slurred for r in (31, 32, 33))
+    assert dance[34].onset == dance[35].onset == dance[36].onset  # the closing triple stop
+    assert {dance[r].string for r in (34, 35, 36)} == {L.D, L.A, L.E}
+    assert [dance[r].slurred for r in (15, 16, 17)] == [False, True, False]
+    waltz, noct = _by_row(fixture_pieces["Waltz in A"]), _by_row(fixture_pieces["Nocturne in G"])
+    assert waltz[23].harmonic == 1 and noct[16].harmonic == 1
+    assert [r for r, n in sorted(waltz.items()) if n.slurred] == [4, 5, 13, 19, 20, 21]
+    assert [r for r, n in sorted(noct.items()) if n.slurred] == [3, 8, 18, 19, 22, 23, 24]
+
+
+def test_fixture_crlf_file_reads_as_its_lf_copy(fixture_pieces, tmp_path):
+    src = FIXTURE_DIR / "Waltz in A.csv"
+    raw = src.read_bytes()
+    assert raw.count(b"\r\n") == raw.count(b"\n") == 26
+    assert b"\r" not in (FIXTURE_DIR / "Dance in D.csv").read_bytes()
+    lf = tmp_path / src.name
+    lf.write_bytes(raw.replace(b"\r\n", b"\n"))
+    a, b = fixture_pieces["Waltz in A"], read_ytvf(lf)
+    assert a.notes == b.notes and a.meta["repairs"] == b.meta["repairs"]
 
 
 # ----------------------------------------------------------------------------- synthetic files
