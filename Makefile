@@ -5,13 +5,23 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-DATA ?= ../shared/data
 OUT ?= out
+# The external data sets (YTVF and TNUA annotations, real audio): DATA when given, else ../shared/data
+# beside the checkout when it is there, else data/sources (what `make fetch-data` writes).
+ifdef DATA
+  DATA_FROM := DATA=$(DATA)
+else ifneq ($(wildcard ../shared/data/ytvf),)
+  DATA := ../shared/data
+  DATA_FROM := ../shared/data beside the checkout
+else
+  DATA := data/sources
+  DATA_FROM := data/sources, from make fetch-data
+endif
 APT_PACKAGES := fluidsynth libfluidsynth3 fluid-soundfont-gm timgm6mb-soundfont \
 	musescore-general-soundfont-small libsndfile1 ffmpeg libportaudio2 jackd2 liblo-tools puredata-core \
 	chromium
 
-.PHONY: setup system-deps demo test lint clean data model
+.PHONY: setup system-deps demo test lint clean data model fetch-data data-source
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -50,18 +60,27 @@ demo: setup
 	@echo "      Unity: realtime/receivers/unity/SyncViolinistReceiver.cs with --coords unity;"
 	@echo "      TouchDesigner: realtime/receivers/touchdesigner.md (OSC In CHOP/DAT on port $(DEMO_PORT))."
 
+# The public data sets from their authors' repositories, pinned and verified, into data/sources.
+fetch-data: setup
+	$(PY) -m offline_train.fetch --out data/sources
+
+data-source:
+	@echo "data: $(abspath $(DATA)) ($(DATA_FROM))"
+
 # The default model from nothing: every run, the evaluation, the export; shipped to models/pretrained.
-model: setup
+model: setup data-source
 	@[ -d data/full/train ] || $(MAKE) data
 	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained
 
 # The full training set: every YTVF and TNUA piece and 200 music21 tunes, FluidSynth and built-in sounds.
-data: system-deps setup
+data: system-deps setup data-source
+	@[ -d $(DATA)/ytvf ] && [ -d $(DATA)/tnua ] || { echo "data: no YTVF/TNUA annotations at $(DATA):\
+	 run make fetch-data, or pass DATA=/path/to/data"; exit 1; }
 	$(PY) -m offline_train.build_dataset --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
 		--out data/full --renderer mixed --seed 0
 
-test: system-deps setup
-	SYNCVIOLIN_DATA=$(abspath $(DATA)) $(PY) -m pytest -q
+test: system-deps setup data-source
+	SYNCVIOLIN_DATA=$(abspath $(DATA)) SYNCVIOLIN_DATA_FROM="$(DATA_FROM)" $(PY) -m pytest -q
 
 lint: setup
 	$(VENV)/bin/ruff check .
