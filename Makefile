@@ -76,7 +76,7 @@ model: setup data-source
 data: system-deps setup data-source
 	@[ -d $(DATA)/ytvf ] && [ -d $(DATA)/tnua ] || { echo "data: no YTVF/TNUA annotations at $(DATA):\
 	 run make fetch-data, or pass DATA=/path/to/data"; exit 1; }
-	$(PY) -m offline_train.build_dataset --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
+	$(PY) -m offline_train.dataset.build --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
 		--out data/full --renderer mixed --seed 0
 
 test: system-deps setup data-source

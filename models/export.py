@@ -226,7 +226,7 @@ def quantize_int8(src: str, dst: str) -> None:
     cache, which roughly halves the onnxruntime step. The contract (names,
     shapes, states, metadata) is unchanged; the metadata key ``weights``
     becomes ``int8``. Outputs differ from the float graph by quantization
-    error: ``offline_train.export --int8`` measures it against the torch model.
+    error: ``offline_train.training.export --int8`` measures it against the torch model.
     """
     import logging
 

@@ -47,7 +47,7 @@ class ModelInfo:
 
     @property
     def weights(self) -> str:
-        """``float32``, or ``int8`` for a file quantized by ``offline_train.export --int8``."""
+        """``float32``, or ``int8`` for a file quantized by ``offline_train.training.export --int8``."""
         return self.raw.get("weights", "float32")
 
 
@@ -60,7 +60,7 @@ def parse_metadata(props: dict[str, str], what: str = "model file") -> ModelInfo
     missing = [k for k in REQUIRED_KEYS if k not in props]
     if missing:
         raise ModelFileError(f"{what}: metadata lacks {missing}; expected a streaming model exported by "
-                             "`python -m offline_train.export` (DESIGN.md §7)")
+                             "`python -m offline_train.training.export` (DESIGN.md §7)")
     if props["format_version"] != FORMAT_VERSION:
         raise ModelFileError(f"{what}: model format version {props['format_version']!r}; this engine reads "
                              f"version {FORMAT_VERSION!r}")

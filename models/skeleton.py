@@ -123,7 +123,7 @@ def bone_lengths(joints: np.ndarray) -> np.ndarray:
 
 # Body size. Audio says nothing about how tall the player is, so the motion
 # networks learn one body: every take's joints are scaled about the floor
-# origin to a REFERENCE_HEIGHT_M player (offline_train.data), and the engine
+# origin to a REFERENCE_HEIGHT_M player (offline_train.training.data), and the engine
 # scales the output to the avatar's height. The height of a skeleton is read
 # off its bones: the sum of the 74 bone lengths is 3.94–4.00 × body height for
 # the five virtual performers (1.55–1.90 m), whose mean ratio is the constant.

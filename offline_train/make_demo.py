@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .build_dataset import NOTE_COLUMNS, Job, PieceRef, build_one
+from offline_train.dataset.build import NOTE_COLUMNS, Job, PieceRef, build_one
 
 PIECE = "oneills1850/0001-0050.abc#12"
 SOUND = "fluid:violin"

@@ -9,10 +9,10 @@ engine's model), the bidirectional reference, the audio-only LSTM and
 single-branch baselines, and causal stacks with look-ahead 1, 2 and 4 for the
 latency/accuracy sweep; the bidirectional reference is the checkpoint of its
 lowest validation loss (:data:`REFERENCE`), the others their final step.
-Then ``offline_train.export`` of the causal run, as
+Then ``offline_train.training.export`` of the causal run, as
 float32 (``default-fp32.onnx``, equal to the torch model) and with int8
 weights (``default.onnx``, the engine's default: 4× smaller, about twice as
-fast a step), and ``offline_train.evaluate`` on the test split (all sources,
+fast a step), and ``offline_train.evaluation.evaluate`` on the test split (all sources,
 and YTVF alone), both files evaluated beside the runs as the engine streams
 them. ``--ship DIR`` copies the two model files, the evaluation JSON and a
 Markdown summary there (``models/pretrained`` for the shipped default). ``--jobs``
@@ -66,7 +66,7 @@ def train_run(name: str, extra: tuple[str, ...], a) -> float:
         print(f"pipeline: {name}: trained already ({out}), kept", flush=True)
         return 0.0
     out.mkdir(parents=True, exist_ok=True)
-    cmd = _py("offline_train.train", "--data", str(a.data), "--out", str(out), "--preset", "rt",
+    cmd = _py("offline_train.training.train", "--data", str(a.data), "--out", str(out), "--preset", "rt",
               "--steps", str(a.steps), "--val-every", str(a.val_every), "--threads", str(a.threads),
               "--balance", "source", "--bow-weight", str(a.bow_weight), "--bf-steps", str(a.bf_steps),
               "--bf-lr-schedule", a.bf_schedule, *extra)
@@ -85,7 +85,7 @@ MODEL_FILES = {"default.onnx": ("--int8",), "default-fp32.onnx": ()}  # file →
 def evaluate_cmd(a, out: Path, extra: tuple[str, ...] = (), sweep: bool = True) -> list[str]:
     """The evaluate command line (the exported model files included; the look-ahead sweep when ``sweep``)."""
     r = a.runs
-    cmd = _py("offline_train.evaluate", "--data", str(a.data), "--causal", str(r / "causal"),
+    cmd = _py("offline_train.evaluation.evaluate", "--data", str(a.data), "--causal", str(r / "causal"),
               "--bidirectional", str(r / "bidirectional"),
               "--baseline", f"audio_lstm={r / 'audio_lstm'}",
               "--baseline", f"single_branch={r / 'single_branch'}",
@@ -100,7 +100,7 @@ def evaluate_cmd(a, out: Path, extra: tuple[str, ...] = (), sweep: bool = True) 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_train.pipeline",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=Path("data/full"), help="a build_dataset folder")
+    ap.add_argument("--data", type=Path, default=Path("data/full"), help="a built dataset folder")
     ap.add_argument("--runs", type=Path, default=Path("runs/default"), help="folder for the run folders")
     ap.add_argument("--steps", type=int, default=3000, help="training steps of the motion stage")
     ap.add_argument("--bf-steps", type=int, default=BF_STEPS,
@@ -124,8 +124,8 @@ def main(argv=None) -> int:
         secs = dict(zip([n for n, _ in RUNS], times, strict=True))
     train_wall = time.perf_counter() - t0
     for name, opts in MODEL_FILES.items():
-        subprocess.check_call(_py("offline_train.export", str(a.runs / "causal"), "--out", str(a.runs / name),
-                                  *opts))
+        subprocess.check_call(_py("offline_train.training.export", str(a.runs / "causal"),
+                                  "--out", str(a.runs / name), *opts))
     # the issue's figures: the YTVF test pieces, every baseline and the look-ahead sweep, DTW on every
     # 4th frame; beside it, every test piece (TNUA and music21 too) without the pitch baseline (pYIN over
     # 5 h of audio) and the sweep, coarser DTW. Both at once, one thread each.

@@ -280,7 +280,7 @@ def _validate(z, path: Path) -> Clip:
             opt[key] = None
     estimated = opt["violin"] is None and opt["bow"] is None
     if estimated:  # a streamed pose (syncviolin listen): draw the violin and bow the viewer draws
-        from .violinist.instrument import estimate_from_joints
+        from offline_train.dataset.violinist.instrument import estimate_from_joints
 
         opt["violin"], opt["bow"] = estimate_from_joints(joints)
     audio_s, frames_s = len(audio) / sr, n / fps

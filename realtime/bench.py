@@ -125,8 +125,7 @@ def _engine(model: Path, sinks, *, threads: int, max_lag_s):
 
 
 def _osc_sink(port: int):
-    from .cli import OscSink
-    from .osc import Destination, OscOutput
+    from .osc import Destination, OscOutput, OscSink
 
     out = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="frame", coords="zup")
     return out, OscSink(out)

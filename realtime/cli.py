@@ -153,7 +153,7 @@ def model_path(arg: Path | None) -> Path:
         return arg
     if not DEFAULT_MODEL.is_file():
         raise EngineError(f"no default model at {DEFAULT_MODEL}; pass --model FILE.onnx "
-                          "(export one with `python -m offline_train.export RUN --out FILE.onnx`)")
+                          "(export one with `python -m offline_train.training.export RUN --out FILE.onnx`)")
     return DEFAULT_MODEL
 
 
@@ -209,19 +209,6 @@ def make_viewer(a):
     v.start()
     print(f"syncviolin: view at {v.url}", file=sys.stderr)
     return v
-
-
-class OscSink:
-    """Frames → the OSC output (with note-onset events)."""
-
-    __name__ = "osc"
-
-    def __init__(self, out) -> None:
-        self.out = out
-
-    def __call__(self, frame) -> None:
-        self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence,
-                            frame.onset, frame.held)
 
 
 class StatusLine:
@@ -325,6 +312,8 @@ def stream(engine, source, status: StatusLine, *, flush: bool, stop_after: float
 # ---------------------------------------------------------------- commands
 def serve(a, source, *, max_lag_s: float | None, flush: bool) -> int:
     """Stream ``source`` through the engine to the OSC outputs (and the viewer); report at the end."""
+    from .osc import OscSink
+
     osc = None
     viewer = None
     try:

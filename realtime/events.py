@@ -14,7 +14,7 @@ value takes over, with that frame's number and time. The frame codes
 themselves are not held back.
 
 The defaults were chosen on the validation takes of the built dataset
-(``python -m offline_train.event_eval --data data/full --split validation
+(``python -m offline_train.evaluation.event_eval --data data/full --split validation
 --tune``) by F1 against the labels' changes within :data:`TOLERANCE_S`, among
 holds of at most 117 ms (an event without an onset never comes later than
 that); ``--split test`` scores them, beside the raw codes and a plain hold.

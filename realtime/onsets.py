@@ -14,7 +14,7 @@ missing). The adaptive part follows the level of steady noise or tremolo;
 ``delta`` keeps digital silence and tiny changes quiet.
 
 The defaults were chosen on the validation takes of the built dataset
-(``python -m offline_train.onset_eval --data data/full --split validation
+(``python -m offline_train.evaluation.onset_eval --data data/full --split validation
 --tune``); ``--split test --model FILE.onnx`` scores them against the test takes' true note
 starts, beside the old rule (an onset whenever the model's played string,
 finger, position or bow changed), which fired five times too often.

@@ -382,3 +382,16 @@ class OscOutput:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class OscSink:
+    """Frames → the OSC output (with note-onset events)."""
+
+    __name__ = "osc"
+
+    def __init__(self, out) -> None:
+        self.out = out
+
+    def __call__(self, frame) -> None:
+        self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence,
+                            frame.onset, frame.held)

@@ -103,7 +103,7 @@ class Stepper:
         path = Path(path)
         if not path.is_file():
             raise EngineError(f"model file {path} does not exist (expected a .onnx file from "
-                              "`python -m offline_train.export`)")
+                              "`python -m offline_train.training.export`)")
         import onnxruntime as ort
 
         so = ort.SessionOptions()

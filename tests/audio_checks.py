@@ -6,7 +6,7 @@ import librosa
 import numpy as np
 
 from models import labels as L
-from offline_train.score import Performance, PlayedNote
+from offline_train.dataset.score import Performance, PlayedNote
 
 SR = 24_000
 STRING_OF = {55: L.G, 62: L.D, 67: L.G, 69: L.A, 71: L.A, 74: L.A, 76: L.E, 81: L.E}

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from offline_train.render import augment as A
+from offline_train.dataset.render import augment as A
 
 SR = 24_000
 

@@ -5,7 +5,7 @@ import numpy as np
 from test_evaluate import make_take
 
 from models import labels as L
-from offline_train import bow_parity as BP
+from offline_train.evaluation import bow_parity as BP
 
 U, D, N = L.UP, L.DOWN, L.NONE["bow"]
 

@@ -12,8 +12,8 @@ from scipy.stats import spearmanr
 from models import labels as L
 from models import skeleton as S
 from models.features import FeatureConfig, logmel
-from offline_train import build_dataset as B
-from offline_train.readers import read_ytvf
+from offline_train.dataset import build as B
+from offline_train.dataset.readers import read_ytvf
 
 
 @pytest.fixture(scope="session")
@@ -193,7 +193,7 @@ def test_bad_settings_are_clear_errors(tmp_path, capsys):
 
 
 def test_missing_fluidsynth_is_a_clear_error_before_any_work(tmp_path, capsys, monkeypatch):
-    import offline_train.render as R
+    import offline_train.dataset.render as R
 
     def no_library(renderer=None):
         raise R.RenderError("FluidSynth library not found: install the Debian package libfluidsynth3")

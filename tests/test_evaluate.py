@@ -12,12 +12,12 @@ from models import labels as L
 from models import skeleton as S
 from models.baselines import AudioLSTM, SingleBranchMotion
 from models.networks import MotionNet, preset
-from offline_train import evaluate as EV
-from offline_train import metrics as M
-from offline_train import train as TR
-from offline_train.build_dataset import NOTE_COLUMNS
-from offline_train.data import Stats, Take, load_split
-from offline_train.planner import lowest_position_fingering
+from offline_train.dataset.build import NOTE_COLUMNS
+from offline_train.dataset.planner import lowest_position_fingering
+from offline_train.evaluation import evaluate as EV
+from offline_train.evaluation import metrics as M
+from offline_train.training import train as TR
+from offline_train.training.data import Stats, Take, load_split
 
 FPS = 60
 HOP = F.SAMPLE_RATE // FPS
@@ -192,7 +192,7 @@ def test_evaluate_end_to_end(tiny, runs, tmp_path):
 
 def test_model_files_are_evaluated_as_the_engine_runs_them(tiny, runs, tmp_path):
     """Exported files (float and int8) of the causal run, streamed through onnxruntime, score as the run."""
-    from offline_train import export as EX
+    from offline_train.training import export as EX
     from realtime.stepper import Stepper
 
     fp32, int8 = tmp_path / "fp32.onnx", tmp_path / "int8.onnx"

@@ -1,12 +1,12 @@
 """Bow and string change events (realtime.events), through the OSC output, and their scoring
-(offline_train.event_eval)."""
+(offline_train.evaluation.event_eval)."""
 
 import numpy as np
 import pytest
 from test_evaluate import score_tiny_split
 
 from models import labels as L
-from offline_train import event_eval as EE
+from offline_train.evaluation import event_eval as EE
 from realtime import events as EV
 from realtime.events import HeldState, HoldConfig, changes, held
 

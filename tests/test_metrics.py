@@ -7,8 +7,8 @@ import pytest
 
 from models import labels as L
 from models import skeleton as S
-from offline_train import metrics as M
-from offline_train.build_dataset import NOTE_COLUMNS
+from offline_train.dataset.build import NOTE_COLUMNS
+from offline_train.evaluation import metrics as M
 
 FPS = 60
 

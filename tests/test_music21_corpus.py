@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from models import labels as L
-from offline_train import planner
-from offline_train.readers import music21_corpus as M
-from offline_train.score import PieceError
+from offline_train.dataset import planner
+from offline_train.dataset.readers import music21_corpus as M
+from offline_train.dataset.score import PieceError
 
 RYAN = "ryansMammoth/AfterTheHareReel.abc#1"  # slurs, up/down-bow marks, a mid-tune pickup, 2/4
 ONEILL = "oneills1850/1476-1555.abc#1489"  # slurs around triplets that music21 leaves open

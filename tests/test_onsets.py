@@ -1,11 +1,11 @@
-"""Note onsets from the log-mel stream (realtime.onsets) and their scoring (offline_train.onset_eval)."""
+"""Note onsets from the log-mel stream (realtime.onsets), their scoring (evaluation.onset_eval)."""
 
 import numpy as np
 import pytest
 from test_evaluate import score_tiny_split
 
 from models import features as F
-from offline_train import onset_eval as OE
+from offline_train.evaluation import onset_eval as OE
 from realtime import onsets as ON
 from realtime.onsets import OnsetConfig, OnsetDetector, flux, onsets, pick
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from models import labels as L
-from offline_train.performance import frame_labels, interpret
-from offline_train.score import Note, Piece, PieceError
+from offline_train.dataset.performance import frame_labels, interpret
+from offline_train.dataset.score import Note, Piece, PieceError
 
 
 def _piece():

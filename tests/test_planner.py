@@ -12,9 +12,9 @@ import pytest
 from conftest import FIXTURES
 
 from models import labels as L
-from offline_train import planner as P
-from offline_train.readers import list_tnua, list_ytvf, read_tnua, read_ytvf
-from offline_train.score import Note, Piece, PieceError
+from offline_train.dataset import planner as P
+from offline_train.dataset.readers import list_tnua, list_ytvf, read_tnua, read_ytvf
+from offline_train.dataset.score import Note, Piece, PieceError
 
 # ------------------------------------------------------------------ helpers ---
 A_MAJOR_UP_A_STRING = [69, 71, 73, 74, 76, 78, 80, 81, 83, 85, 86, 88]  # A4 .. E6

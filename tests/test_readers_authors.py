@@ -10,8 +10,21 @@ import pytest
 import soundfile as sf
 
 from models import labels as L
-from offline_train.readers import AuthorsItem, AuthorsLayoutError, iter_authors, list_authors, read_authors
-from offline_train.readers.authors import AUDIO_DIR, JOINTS_DIR, MEL_DIR, ONEHOT_DIR, SPLITS, decode_audio
+from offline_train.dataset.readers import (
+    AuthorsItem,
+    AuthorsLayoutError,
+    iter_authors,
+    list_authors,
+    read_authors,
+)
+from offline_train.dataset.readers.authors import (
+    AUDIO_DIR,
+    JOINTS_DIR,
+    MEL_DIR,
+    ONEHOT_DIR,
+    SPLITS,
+    decode_audio,
+)
 
 T = 40
 SR = 16_000

@@ -10,10 +10,10 @@ import pytest
 from conftest import FIXTURES
 
 from models import labels as L
-from offline_train.readers import list_tnua, read_tnua, tnua_piece_groups
-from offline_train.readers.tnua import COLUMNS
-from offline_train.readers.ytvf import STANDARD_METERS_BEATS, TIME_TOL_BEATS
-from offline_train.score import Piece, PieceError
+from offline_train.dataset.readers import list_tnua, read_tnua, tnua_piece_groups
+from offline_train.dataset.readers.tnua import COLUMNS
+from offline_train.dataset.readers.ytvf import STANDARD_METERS_BEATS, TIME_TOL_BEATS
+from offline_train.dataset.score import Piece, PieceError
 
 FIXTURE_DIR = FIXTURES / "tnua"  # hand-written files in the TNUA layout (tests/fixtures/README.md)
 HEADER = ",".join(COLUMNS)

@@ -11,9 +11,9 @@ import pytest
 from conftest import FIXTURES
 
 from models import labels as L
-from offline_train.readers import list_ytvf, read_ytvf
-from offline_train.readers.ytvf import COLUMNS, STANDARD_METERS_BEATS, TIME_TOL_BEATS
-from offline_train.score import Note, Piece, PieceError
+from offline_train.dataset.readers import list_ytvf, read_ytvf
+from offline_train.dataset.readers.ytvf import COLUMNS, STANDARD_METERS_BEATS, TIME_TOL_BEATS
+from offline_train.dataset.score import Note, Piece, PieceError
 
 FIXTURE_DIR = FIXTURES / "ytvf"  # hand-written files in the YTVF layout (tests/fixtures/README.md)
 HEADER = ",".join(COLUMNS)

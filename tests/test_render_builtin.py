@@ -10,7 +10,7 @@ import pytest
 from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 
 from models import labels as L
-from offline_train.render import (
+from offline_train.dataset.render import (
     BOW_CHANGE_DIP_DB,
     BOW_TILT_DB,
     BOW_TILT_FULL_S,
@@ -25,8 +25,8 @@ from offline_train.render import (
     strokes,
     vibrato_track,
 )
-from offline_train.render.builtin import BUILTIN_SOUNDS, render_builtin
-from offline_train.score import Performance, PieceError
+from offline_train.dataset.render.builtin import BUILTIN_SOUNDS, render_builtin
+from offline_train.dataset.score import Performance, PieceError
 
 
 def centroid(x: np.ndarray) -> float:

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from audio_checks import SR, f0_track, frame_db, note, perf, power_db, seg
 
-import offline_train.render as render_pkg
+import offline_train.dataset.render as render_pkg
 from models import labels as L
-from offline_train.render import PEAK_DBFS, RenderError, available_sounds, render, strokes
-from offline_train.render import fluidsynth as F
-from offline_train.score import Performance
+from offline_train.dataset.render import PEAK_DBFS, RenderError, available_sounds, render, strokes
+from offline_train.dataset.render import fluidsynth as F
+from offline_train.dataset.score import Performance
 
 pytestmark = pytest.mark.integration
 

@@ -12,8 +12,8 @@ import torch
 from models import labels as L
 from models import skeleton as S
 from models.networks import preset
-from offline_train import train as TR
-from offline_train.data import Stats, corrupt_onehot, load_split, sample_windows
+from offline_train.training import train as TR
+from offline_train.training.data import Stats, corrupt_onehot, load_split, sample_windows
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -121,7 +121,7 @@ def test_cosine_schedule_decays_the_learning_rate(tiny, tmp_path):
 
 
 def test_source_balance_gives_every_source_an_equal_share():
-    from offline_train.data import Take, take_weights
+    from offline_train.training.data import Take, take_weights
 
     def take(n, src):
         return Take("t", np.zeros((n, 128), np.float16), np.zeros((n, 4), np.int8),
@@ -156,7 +156,7 @@ def test_bad_data_folder(tmp_path, capsys):
 def test_ddp_two_cpu_processes_run_a_step(tiny, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
-           "-m", "offline_train.train", "--data", str(tiny), "--out", str(run), "--steps", "2",
+           "-m", "offline_train.training.train", "--data", str(tiny), "--out", str(run), "--steps", "2",
            "--val-every", "2", "--window", "32", "--batch-motion", "4", "--batch-bf", "2"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
@@ -167,7 +167,7 @@ def test_ddp_two_cpu_processes_run_a_step(tiny, tmp_path):
 
 
 def test_export_cli_writes_a_checked_model_file(tiny, tmp_path):
-    from offline_train import export as EX
+    from offline_train.training import export as EX
 
     run = tmp_path / "run"
     assert TR.main(["--data", str(tiny), "--out", str(run), "--steps", "4", "--val-every", "4",

@@ -10,12 +10,12 @@ import pytest
 from models import labels as L
 from models import skeleton as S
 from models.features import frame_times
-from offline_train.performance import frame_labels
-from offline_train.planner import fingering_candidates
-from offline_train.score import Performance, PlayedNote
-from offline_train.violinist import PERFORMERS, Motion, Performer, ViolinistError, instrument, perform
-from offline_train.violinist import kinematics as K
-from offline_train.violinist import timeline as TL
+from offline_train.dataset.performance import frame_labels
+from offline_train.dataset.planner import fingering_candidates
+from offline_train.dataset.score import Performance, PlayedNote
+from offline_train.dataset.violinist import PERFORMERS, Motion, Performer, ViolinistError, instrument, perform
+from offline_train.dataset.violinist import kinematics as K
+from offline_train.dataset.violinist import timeline as TL
 
 FPS = 60
 SPAN_ST = {1: 0, 2: 2, 3: 3, 4: 5}  # semitones above the index, inside the planner's spans
@@ -708,7 +708,7 @@ def test_stop_distances_and_position_table():
 
 
 def test_sketch_writes_a_png(tmp_path, motions):
-    from offline_train.violinist.sketch import draw
+    from offline_train.dataset.violinist.sketch import draw
 
     m = motions["anna"]
     out = draw(m.joints, m.violin, m.bow, [10, 200], tmp_path / "poses.png", views=("front", "bow_side"))
@@ -741,7 +741,7 @@ def test_quick_changes_between_arco_and_pizzicato_stay_humanly_fast():
 def test_slerp_frames_is_exact_at_the_ends_and_continuous_through_a_half_turn():
     from scipy.spatial.transform import Rotation
 
-    from offline_train.violinist import kinematics as KK
+    from offline_train.dataset.violinist import kinematics as KK
 
     T = 200
     ang = np.deg2rad(np.linspace(170.0, 190.0, T))  # the target frame turns through a half turn

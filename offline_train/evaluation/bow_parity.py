@@ -1,6 +1,6 @@
 """Could tracking the alternation of bow strokes lift bow-direction accuracy? An upper-bound analysis.
 
-    python -m offline_train.bow_parity --model models/pretrained/default-fp32.onnx --data data/full
+    python -m offline_train.evaluation.bow_parity --model models/pretrained/default-fp32.onnx --data data/full
 
 A model file's bow posteriors on the held-out test takes (YTVF by default),
 streamed as the engine runs them, go through a two-state forward filter
@@ -13,7 +13,7 @@ far from independent evidence). Two kinds of boundaries:
 * ``onsets``: every true note start, flipping with the share of note starts
   that change the bow (a slur keeps it) — what a good onset detector gives.
 
-Prints note-level bow accuracy (:func:`offline_train.metrics.note_accuracy`)
+Prints note-level bow accuracy (:func:`offline_train.evaluation.metrics.note_accuracy`)
 for the shipped argmax and each filter setting, and writes them as JSON with
 ``--out``. Causal: the filter at frame t reads frames ≤ t only.
 """
@@ -119,7 +119,7 @@ def model_file_posteriors(model: Path, takes: list) -> list[np.ndarray]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.bow_parity",
+    ap = argparse.ArgumentParser(prog="python -m offline_train.evaluation.bow_parity",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--model", type=Path, required=True, help="a streaming model file (.onnx)")
     ap.add_argument("--data", type=Path, required=True, help="a built dataset (make data)")
@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--source", default="ytvf", help="only takes of this source ('' for all)")
     ap.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     a = ap.parse_args(argv)
-    from .data import load_split
+    from offline_train.training.data import load_split
 
     takes = [t for t in load_split(a.data, a.split)
              if t.notes is not None and (not a.source or t.source == a.source)]

@@ -1,7 +1,8 @@
 """How well the engine's bow and string events match the labels' changes in built takes.
 
-    python -m offline_train.event_eval --data data/full --split test [--model FILE.onnx] [--out FILE.json]
-    python -m offline_train.event_eval --data data/full --split validation --tune
+    python -m offline_train.evaluation.event_eval --data data/full --split test \
+        [--model FILE.onnx] [--out FILE.json]
+    python -m offline_train.evaluation.event_eval --data data/full --split validation --tune
 
 Streams the model file (default: the shipped model) over each take, as the
 engine does, and scores its events (:mod:`realtime.events`: a change of the

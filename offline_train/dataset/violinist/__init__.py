@@ -3,7 +3,7 @@
 :func:`perform` turns the played notes into the 75 joints of DESIGN.md §5 plus
 the violin's and the bow's points, frame by frame::
 
-    from offline_train.violinist import PERFORMERS, perform
+    from offline_train.dataset.violinist import PERFORMERS, perform
     motion = perform(perf, PERFORMERS["anna"], n_frames=T, fps=60, seed=take_seed)
     motion.joints  # (T, 75, 3) float32, metres, native frame (x right, y forward, z up)
 
@@ -24,7 +24,7 @@ import numpy as np
 
 from models import skeleton as S
 from models.features import SUPPORTED_FPS, frame_times
-from offline_train.score import Performance
+from offline_train.dataset.score import Performance
 
 from . import instrument
 from .body import pose_body

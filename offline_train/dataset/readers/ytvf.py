@@ -5,7 +5,7 @@ One CSV per piece, one row per note, columns
 (``../shared/data/ytvf/COLUMNS.md``). ``start`` is in beats (quarter notes)
 within bar ``bars``; there is no meter column, so bar lengths are inferred
 from the notes (:func:`infer_bar_lengths`). The reader returns a
-:class:`~offline_train.score.Piece` whose onsets are absolute beats from the
+:class:`~offline_train.dataset.score.Piece` whose onsets are absolute beats from the
 first note.
 
 Quirks of the real files, each repaired and recorded as a string naming the
@@ -22,11 +22,11 @@ file and row in ``piece.meta["repairs"]``:
   stop a string away from the pitch): the one string on which that position
   and finger give the pitch, else string/position/finger ``None``.
 
-Malformed rows raise :class:`~offline_train.score.PieceError` with the file
+Malformed rows raise :class:`~offline_train.dataset.score.PieceError` with the file
 and the 1-based row number (header = row 1).
 
 The table reading, pitch and fingering checks and bar-length inference here
-are shared with the TNUA reader (:mod:`offline_train.readers.tnua`).
+are shared with the TNUA reader (:mod:`offline_train.dataset.readers.tnua`).
 """
 
 from __future__ import annotations

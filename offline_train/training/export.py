@@ -1,8 +1,8 @@
 """Export a trained causal run as the engine's streaming model file.
 
-    python -m offline_train.export RUN --out FILE.onnx [--int8] [--check-frames 600]
+    python -m offline_train.training.export RUN --out FILE.onnx [--int8] [--check-frames 600]
 
-RUN holds ``bf.pt`` and ``motion.pt`` from :mod:`offline_train.train` (causal
+RUN holds ``bf.pt`` and ``motion.pt`` from :mod:`offline_train.training.train` (causal
 form, same config). The file is checked after writing: chunked streaming
 through onnxruntime must equal the whole-sequence causal torch model (within
 :data:`STREAM_TOLERANCE`). ``--int8`` then quantizes the weights
@@ -47,7 +47,7 @@ def load_stack(run: Path) -> tuple[StreamingStack, dict]:
 def run_fps(run: Path) -> int:
     cfg = run / "config.json"
     if not cfg.exists():
-        raise TrainError(f"{run}: no config.json (not a run folder from offline_train.train?)")
+        raise TrainError(f"{run}: no config.json (not a run folder from offline_train.training.train?)")
     return int(json.loads(cfg.read_text())["fps"])
 
 
@@ -101,7 +101,8 @@ def stream_check(path: Path, stack: StreamingStack, frames: int, seed: int = 0) 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.export", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m offline_train.training.export",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path, help="training run folder (bf.pt, motion.pt)")
     ap.add_argument("--out", type=Path, required=True, help="output .onnx file")
     ap.add_argument("--fps", type=int, default=None, help="override the frame rate stored with the data")

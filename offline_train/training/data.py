@@ -1,4 +1,4 @@
-"""Training windows from built datasets (``build_dataset`` .npz files) or the authors' layout.
+"""Training windows from built datasets (``offline_train.dataset.build`` .npz files) or the authors' layout.
 
 A split is loaded whole into memory (a few hundred MB for hours of 60 fps
 data) as a list of :class:`Take`; :func:`sample_windows` draws random
@@ -36,7 +36,7 @@ class Take:
     performer: str = ""
     sound: str = ""
     source: str = ""
-    notes: np.ndarray | None = None  # (M, 10) see build_dataset.NOTE_COLUMNS
+    notes: np.ndarray | None = None  # (M, 10) see dataset.build.NOTE_COLUMNS
     height_m: float = S.REFERENCE_HEIGHT_M  # the player's height, estimated from the bones as loaded
 
     def __len__(self) -> int:
@@ -69,7 +69,7 @@ def load_take(path: Path) -> Take:
     with z:
         missing = [k for k in REQUIRED if k not in z.files]
         if missing:
-            raise DataError(f"{path}: missing keys {missing}; expected a build_dataset file")
+            raise DataError(f"{path}: missing keys {missing}; expected a built dataset file")
         mel, lab, j = z["mel"], z["labels"], z["joints"]
         if mel.ndim != 2 or lab.shape != (len(mel), 4) or j.shape != (len(mel), S.N_JOINTS, 3):
             raise DataError(f"{path}: shapes mel {mel.shape}, labels {lab.shape}, joints {j.shape} disagree")
@@ -84,10 +84,10 @@ def load_take(path: Path) -> Take:
 
 
 def load_split(root: Path, split: str, *, fps: int | None = None) -> list[Take]:
-    """All takes of OUT/<split>/ (a build_dataset folder) or an authors'-layout root."""
+    """All takes of OUT/<split>/ (a built dataset folder) or an authors'-layout root."""
     root = Path(root)
     if (root / "aud").is_dir():
-        from .readers.authors import iter_authors
+        from offline_train.dataset.readers.authors import iter_authors
 
         takes = []
         for it in iter_authors(root, split):
@@ -98,7 +98,7 @@ def load_split(root: Path, split: str, *, fps: int | None = None) -> list[Take]:
     files = sorted(folder.glob("*.npz"))
     if not files:
         raise DataError(f"no .npz files in {folder} (expected OUT/{{train,validation,test}}/ "
-                        "from offline_train.build_dataset, or the authors' layout with aud/)")
+                        "from offline_train.dataset.build, or the authors' layout with aud/)")
     takes = [load_take(f) for f in files]
     fpss = {t.fps for t in takes}
     if len(fpss) != 1 or (fps is not None and fps not in fpss):

@@ -4,7 +4,7 @@
 gives them. ``Performance``: the same notes played — in seconds, with every
 playing parameter decided (string, position, finger, bow stroke, dynamics).
 Renderers turn a Performance into audio, the procedural violinist into
-joints, :func:`offline_train.performance.frame_labels` into (T, 4) codes.
+joints, :func:`offline_train.dataset.performance.frame_labels` into (T, 4) codes.
 
 Codes are those of :mod:`models.labels` (string E=0 … G=3, position 0 = 1st,
 finger 0 = open, bow UP=0 / DOWN=1).

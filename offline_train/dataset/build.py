@@ -1,6 +1,6 @@
 """Build the training data: annotated notes → played → rendered audio + labels + joints.
 
-    python -m offline_train.build_dataset --ytvf DIR [--tnua DIR] [--music21 N] --out DIR
+    python -m offline_train.dataset.build --ytvf DIR [--tnua DIR] [--music21 N] --out DIR
         [--fps 60] [--seed S] [--renderer fluidsynth|builtin|mixed] [--pieces K] [--takes N] [--jobs J]
 
 One ``.npz`` per performance under ``OUT/{train,validation,test}/``; the split
@@ -330,7 +330,7 @@ def print_summary(s: dict, out: Path) -> None:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.build_dataset",
+    ap = argparse.ArgumentParser(prog="python -m offline_train.dataset.build",
                                  description=__doc__.split("\n")[0])
     ap.add_argument("--ytvf", type=Path, help="folder of YTVF CSVs (e.g. ../shared/data/ytvf)")
     ap.add_argument("--tnua", type=Path, help="folder of TNUA CSVs")
@@ -368,7 +368,7 @@ def main(argv=None) -> int:
         jobs = make_jobs(pieces, splits, sorted(PERFORMERS), sounds, takes=a.takes, seed=a.seed,
                          fps=a.fps, out=a.out)
     except BuildError as e:
-        print(f"build_dataset: error: {e}", file=sys.stderr)
+        print(f"dataset.build: error: {e}", file=sys.stderr)
         return 2
     a.out.mkdir(parents=True, exist_ok=True)
     for stale in a.out.glob("*/.*.npz.tmp"):
@@ -380,7 +380,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         for stale in a.out.glob("*/.*.npz.tmp"):
             stale.unlink()
-        print("build_dataset: interrupted; files written so far are complete", file=sys.stderr)
+        print("dataset.build: interrupted; files written so far are complete", file=sys.stderr)
         return 130
     summary = summarise(rows, pieces, time.perf_counter() - t0)
     summary["settings"] = {k: str(v) for k, v in vars(a).items()}

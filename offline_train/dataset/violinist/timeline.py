@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offline_train.score import Performance, PieceError
+from offline_train.dataset.score import Performance, PieceError
 
 CHORD_ONSET_TOL_S = 1e-4  # s: notes of one chord id starting this close form one event
 MIN_TRANSITION_S = 1e-3  # s: shortest transition a keyframe may ask for

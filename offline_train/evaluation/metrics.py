@@ -3,8 +3,8 @@
 Every function works on one take; :func:`average` then averages per-take
 records. Joints are ``(T, 75, 3)`` in metres in the native frame (§5); labels
 are ``(T, 4)`` integer codes in the order of :data:`models.labels.HEADS`; the
-notes table is a build_dataset ``notes`` array ``(M, 10)`` whose columns are
-:data:`offline_train.build_dataset.NOTE_COLUMNS`.
+notes table is a built dataset's ``notes`` array ``(M, 10)`` whose columns are
+:data:`offline_train.dataset.build.NOTE_COLUMNS`.
 
 =========================  ==============================================================
 metric                     definition
@@ -33,8 +33,7 @@ import numpy as np
 
 from models import labels as L
 from models import skeleton as S
-
-from .build_dataset import NOTE_COLUMNS
+from offline_train.dataset.build import NOTE_COLUMNS
 
 # ---------------------------------------------------------------- constants (units in the names)
 MM_PER_M = 1000.0
@@ -306,7 +305,7 @@ def note_frames(notes: np.ndarray, n_frames: int, fps: float) -> tuple[np.ndarra
     """First and one-past-last frame of every note, (M,) int64 each, as the frame labels place notes.
 
     Frame ``t`` carries the note sounding at ``(t + 1) / fps``
-    (:func:`offline_train.performance.frame_labels`); the note's own span, without
+    (:func:`offline_train.dataset.performance.frame_labels`); the note's own span, without
     the bridge to the next note. Clipped to ``[0, n_frames]``.
     """
     nt = _check_notes(notes)

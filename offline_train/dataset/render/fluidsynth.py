@@ -2,7 +2,7 @@
 
 No audio driver: one ``fluidsynth.Synth`` per render call, fed MIDI events at
 their sample times and read out in blocks, deleted afterwards. Reverb and
-chorus are off (rooms are :mod:`offline_train.render.augment`'s job) and the
+chorus are off (rooms are :mod:`offline_train.dataset.render.augment`'s job) and the
 synth has no other randomness, so the same input gives the same samples.
 
 Rate: the synth runs at :data:`RENDER_SR` = 48 kHz and soxr resamples to the
@@ -25,7 +25,7 @@ library handle pyfluidsynth opened), so there is no 16-bit quantisation,
 dither or saturation before peak normalisation; when that handle is not
 available, ``Synth.get_samples`` (int16) is used instead.
 
-Playing, per stroke (:func:`offline_train.render.strokes`):
+Playing, per stroke (:func:`offline_train.dataset.render.strokes`):
 
 * a stroke is one note-on held until the stroke ends; each new stroke of a voice
   goes to the next of :data:`BOW_ROTATION` channels, so a bow change re-attacks
@@ -41,7 +41,7 @@ Playing, per stroke (:func:`offline_train.render.strokes`):
   (generator offset :data:`LEGATO_ATTACK_OFFSET_TC`), so slow-attack presets
   do not swell in again after every large slurred interval;
 * velocity from the note's dynamics, CC11 expression following
-  :func:`~offline_train.render.dynamics_db` (swells on long notes, the dip before
+  :func:`~offline_train.dataset.render.dynamics_db` (swells on long notes, the dip before
   a bow change, level changes inside a slur), pitch bend (range set by RPN 0 to
   :data:`BEND_RANGE_ST`) following the vibrato fields, updated at
   :data:`CONTROL_RATE_HZ`;
@@ -62,7 +62,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from models.features import SAMPLE_RATE
-from offline_train.render import (
+from offline_train.dataset.render import (
     RenderError,
     Stroke,
     check_performance,
@@ -73,7 +73,7 @@ from offline_train.render import (
     velocity_db,
     vibrato_track,
 )
-from offline_train.score import Performance
+from offline_train.dataset.score import Performance
 
 # ---------------------------------------------------------------------------
 # constants (units in the names or comments)
@@ -281,7 +281,7 @@ def render_fluidsynth(perf: Performance, sound: str = "fluid:violin", *, sr: int
     """Render ``perf`` with a FluidSynth sound: float32 mono (N,), ``N = round(perf.duration * sr)``.
 
     ``sound``: a key of :data:`FLUID_SOUNDS`. Peak-normalised to
-    :data:`~offline_train.render.PEAK_DBFS` (zeros if silent). Raises
+    :data:`~offline_train.dataset.render.PEAK_DBFS` (zeros if silent). Raises
     :class:`RenderError` when the soundfont file, its preset, the library or the
     Python module is missing.
     """

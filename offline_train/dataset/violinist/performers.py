@@ -4,7 +4,7 @@ Segment lengths are fractions of body height H (Drillis & Contini, DESIGN.md
 §8) with individual variation of a few per cent; the style fields are the
 habits a teacher would name (how much bow, where in the bow, how high the
 right elbow, how much the body sways). Five performers of 1.55–1.90 m give a
-cross-performer split; ``offline_train.build_dataset`` holds out the last by
+cross-performer split; ``offline_train.dataset.build`` holds out the last by
 name ("emil", of middle height, so the held-out player is no extrapolation).
 """
 

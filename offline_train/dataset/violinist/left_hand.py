@@ -24,8 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from models import labels as L
-from offline_train.planner import ARTIFICIAL_HARMONIC_ST, ARTIFICIAL_TOUCH_ST, NATURAL_HARMONIC_TOUCH_ST
-from offline_train.render import VIBRATO_FADE_IN_S, VIBRATO_FADE_OUT_S
+from offline_train.dataset.planner import (
+    ARTIFICIAL_HARMONIC_ST,
+    ARTIFICIAL_TOUCH_ST,
+    NATURAL_HARMONIC_TOUCH_ST,
+)
+from offline_train.dataset.render import VIBRATO_FADE_IN_S, VIBRATO_FADE_OUT_S
 
 from . import hands
 from . import instrument as V
@@ -49,7 +53,8 @@ STRING_MOVE_S = 0.10  # the hand's turn towards another string
 FINGER_DROP_S, FINGER_LIFT_S = 0.045, 0.05
 FINGER_HOLD_GAP_S = 0.06  # the same finger on the same stop again within this stays down
 FINGER_HOP_DEPTH = 0.55  # the same finger to another string without a gap: lifts to this press weight
-# vibrato: the audio renderer's fades (offline_train.render), so the fingertip follows the sounding pitch
+# vibrato: the audio renderer's fades (offline_train.dataset.render), so the fingertip follows the
+# sounding pitch
 
 # ------------------------------------------------------------- geometry, m ---
 PAD_LIFT = 0.004  # fingertip joint above the free string when pressing (pad thickness − string travel)

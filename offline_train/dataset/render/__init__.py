@@ -1,10 +1,10 @@
-"""Rendering a :class:`~offline_train.score.Performance` to violin audio.
+"""Rendering a :class:`~offline_train.dataset.score.Performance` to violin audio.
 
 Two renderers, chosen by the sound name's prefix:
 
-* ``"builtin:…"`` — :mod:`offline_train.render.builtin`, an additive bowed-string
+* ``"builtin:…"`` — :mod:`offline_train.dataset.render.builtin`, an additive bowed-string
   synth in numpy/scipy that needs no system library;
-* ``"fluid:…"`` — :mod:`offline_train.render.fluidsynth`, sampled violins from
+* ``"fluid:…"`` — :mod:`offline_train.dataset.render.fluidsynth`, sampled violins from
   the Debian soundfonts through FluidSynth (``libfluidsynth3`` + ``pyfluidsynth``).
 
 Both return float32 mono ``(N,)`` at ``sr`` (default 24 000 Hz) with
@@ -20,7 +20,7 @@ follow the same reading of the performance, defined here once:
 * :func:`dynamics_db` gives its level in dB (velocity, swells on long notes, the
   bow slowing before a bow change).
 
-Audio augmentation (room, noise, EQ, gain) is :mod:`offline_train.render.augment`.
+Audio augmentation (room, noise, EQ, gain) is :mod:`offline_train.dataset.render.augment`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 
 from models import labels as L
 from models.features import SAMPLE_RATE
-from offline_train.score import Performance, PlayedNote
+from offline_train.dataset.score import Performance, PlayedNote
 
 # ---------------------------------------------------------------------------
 # constants (units in the names or comments)
@@ -95,7 +95,7 @@ def midi_to_hz(pitch: np.ndarray | float) -> np.ndarray:
 def check_performance(perf: Performance, sr: int) -> int:
     """Validate a performance for rendering at ``sr`` Hz; returns ``N = round(duration * sr)``.
 
-    Raises :class:`~offline_train.score.PieceError` for codes or times out of range
+    Raises :class:`~offline_train.dataset.score.PieceError` for codes or times out of range
     (``Performance.check``) and :class:`RenderError` for what cannot be rendered.
     """
     if not isinstance(perf, Performance):
@@ -326,9 +326,9 @@ def normalise_peak(audio: np.ndarray, peak_dbfs: float = PEAK_DBFS) -> np.ndarra
 
 
 # the renderers import the helpers above from this package
-from offline_train.render.builtin import BUILTIN_SOUNDS, render_builtin  # noqa: E402
-from offline_train.render.fluidsynth import FLUID_SOUNDS, render_fluidsynth  # noqa: E402
-from offline_train.render.fluidsynth import available_sounds as available_fluid_sounds  # noqa: E402
+from offline_train.dataset.render.builtin import BUILTIN_SOUNDS, render_builtin  # noqa: E402
+from offline_train.dataset.render.fluidsynth import FLUID_SOUNDS, render_fluidsynth  # noqa: E402
+from offline_train.dataset.render.fluidsynth import available_sounds as available_fluid_sounds  # noqa: E402
 
 BUILTIN_PREFIX = "builtin:"
 FLUID_PREFIX = "fluid:"

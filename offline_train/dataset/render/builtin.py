@@ -1,6 +1,6 @@
 """A dependency-free violin synth (numpy + scipy): additive bowed string through a body filter.
 
-Model, per stroke (see :func:`offline_train.render.strokes`):
+Model, per stroke (see :func:`offline_train.dataset.render.strokes`):
 
 * **bowed tone** — Helmholtz motion: harmonic partials ``k = 1, 2, …`` with
   amplitudes ``w_k / k · exp(−k·f0/fc)``. Partials of a bowed string are exactly
@@ -14,7 +14,7 @@ Model, per stroke (see :func:`offline_train.render.strokes`):
 * **pitch** — the shared tracks: quick glides between slurred notes, vibrato
   exactly as each note's fields say, plus (per sound) intonation error and a
   slow pitch wander;
-* **level** — :func:`~offline_train.render.dynamics_db` (velocity, swells, the
+* **level** — :func:`~offline_train.dataset.render.dynamics_db` (velocity, swells, the
   bow slowing before a bow change) × an attack at each stroke × an exponential
   release after it (−60 dB in ``7 τ``);
 * **bow noise** — band-passed noise throughout bowed notes, pulsed at the
@@ -43,7 +43,7 @@ from scipy import signal
 
 from models import labels as L
 from models.features import SAMPLE_RATE
-from offline_train.render import (
+from offline_train.dataset.render import (
     LEVEL_GLIDE_S,
     RenderError,
     Stroke,
@@ -57,8 +57,8 @@ from offline_train.render import (
     strokes,
     vibrato_track,
 )
-from offline_train.render.augment import MAX_FREQ_FRACTION, design_biquad
-from offline_train.score import Performance
+from offline_train.dataset.render.augment import MAX_FREQ_FRACTION, design_biquad
+from offline_train.dataset.score import Performance
 
 # ---------------------------------------------------------------------------
 # constants (units in the names or comments)
@@ -107,7 +107,7 @@ class BuiltinSound:
     """One timbre of the built-in synth.
 
     ``body``: biquads ``(kind, freq Hz, gain dB, Q)`` (see
-    :func:`~offline_train.render.augment.design_biquad`); ``brightness``: factor on
+    :func:`~offline_train.dataset.render.augment.design_biquad`); ``brightness``: factor on
     every ``fc``; levels in dB relative to the tone; times in s; pitch errors in cents.
     """
 
@@ -336,7 +336,7 @@ def render_builtin(perf: Performance, sound: str = "builtin:warm", *, sr: int = 
     """Render ``perf`` with a built-in sound: float32 mono (N,), ``N = round(perf.duration * sr)``.
 
     ``sound``: a key of :data:`BUILTIN_SOUNDS`. Peak-normalised to
-    :data:`~offline_train.render.PEAK_DBFS` (all zeros if there are no notes);
+    :data:`~offline_train.dataset.render.PEAK_DBFS` (all zeros if there are no notes);
     release tails past the end are cut. The same performance and sound give the
     same samples.
     """

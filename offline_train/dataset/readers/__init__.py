@@ -6,7 +6,7 @@
 - :func:`read_authors` / :func:`list_authors` / :func:`iter_authors`: the SyncViolinist authors'
   joblib layout → :class:`AuthorsItem` (mel, joints, (T, 4) labels, audio).
 
-Malformed annotation files raise :class:`~offline_train.score.PieceError`; a broken
+Malformed annotation files raise :class:`~offline_train.dataset.score.PieceError`; a broken
 authors' layout raises :class:`AuthorsLayoutError`.
 """
 

@@ -1,7 +1,8 @@
 """How well the engine's note-onset events match the true note starts of built takes.
 
-    python -m offline_train.onset_eval --data data/full --split test [--model FILE.onnx] [--out FILE.json]
-    python -m offline_train.onset_eval --data data/full --split validation --tune
+    python -m offline_train.evaluation.onset_eval --data data/full --split test \
+        [--model FILE.onnx] [--out FILE.json]
+    python -m offline_train.evaluation.onset_eval --data data/full --split validation --tune
 
 Scores :mod:`realtime.onsets` (causal spectral flux on the takes' log-mel, the
 features the engine computes) against each take's note starts (notes starting

@@ -1,13 +1,13 @@
 """Train the bowing/fingering network and the motion network.
 
-    python -m offline_train.train --data DIR --out RUN [--stage bf|motion|both]
+    python -m offline_train.training.train --data DIR --out RUN [--stage bf|motion|both]
         [--form causal|bidirectional] [--preset rt|paper] [--lookahead K]
         [--steps N] [--batch-bf 8] [--batch-motion 32] [--window 128] [--lr 1e-3] [--seed S] [--resume]
         [--val-every 250] [--select best|last] [--model stack|audio_lstm|single_branch]
 
-    torchrun --nproc_per_node=2 -m offline_train.train ...   # DDP: gloo on CPU, nccl on GPU
+    torchrun --nproc_per_node=2 -m offline_train.training.train ...   # DDP: gloo on CPU, nccl on GPU
 
-DIR is a ``build_dataset`` output (train/ validation/ test/) or the authors'
+DIR is a built dataset (``offline_train.dataset.build``) (train/ validation/ test/) or the authors'
 layout (aud/ …). RUN gets ``bf.pt`` and ``motion.pt`` (config, weights,
 optimiser, step, normalisation stats), ``log.csv``, ``log.json`` and
 ``loss_curve.png``. The motion stage learns from ground-truth one-hots with
@@ -387,7 +387,8 @@ def train_stage(stage: str, a, cfg: NetConfig, train: list[Take], val: list[Take
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m offline_train.train", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m offline_train.training.train",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True, help="run folder")
     ap.add_argument("--stage", choices=("bf", "motion", "both"), default="both")

@@ -1,13 +1,13 @@
 """Evaluate trained runs on whole test takes, side by side with the baselines (DESIGN.md §11).
 
-    python -m offline_train.evaluate --data DIR --causal RUN [--bidirectional RUN]
+    python -m offline_train.evaluation.evaluate --data DIR --causal RUN [--bidirectional RUN]
         [--baseline NAME=RUN ...] [--latency-sweep K=RUN ...] [--model-file NAME=FILE.onnx ...]
         [--split test] --out DIR
         [--dtw-stride N] [--no-pitch-baseline] [--device cpu|cuda]
 
-DIR is a ``build_dataset`` output (or the authors' layout: no audio there, so
+DIR is a built dataset (``offline_train.dataset.build``) (or the authors' layout: no audio there, so
 no pitch baseline). A stack RUN holds ``bf.pt`` and ``motion.pt`` from
-:mod:`offline_train.train`; a baseline RUN (``--model audio_lstm`` or
+:mod:`offline_train.training.train`; a baseline RUN (``--model audio_lstm`` or
 ``single_branch``) holds ``motion.pt``. Every model runs over each whole take
 at once — for a causal run that is what streaming computes, frame for frame —
 and its bowing/fingering comes from its own bf network, the motion network
@@ -15,10 +15,10 @@ being fed those posteriors as deployed (a single-branch baseline without a
 ``bf.pt`` of its own takes the posteriors of the stack of its form, or of the
 causal stack when no bidirectional one is given). A causal run with look-ahead
 k answers for frame t - k at step t (bowing/fingering and joints alike); that
-is undone (:func:`offline_train.train.align_lookahead`) so every output is
+is undone (:func:`offline_train.training.train.align_lookahead`) so every output is
 aligned with the frame it describes.
 
-Body size: the networks learn a reference-height body (:mod:`offline_train.data`);
+Body size: the networks learn a reference-height body (:mod:`offline_train.training.data`);
 every model's joints, and the mean pose, are scaled to the take's player before
 they are compared with the truth in metres.
 
@@ -36,7 +36,7 @@ Baselines that need no training: ``mean_pose`` (the training split's mean
 pose on every frame) and ``pitch_lowest_position`` (bowing/fingering from a
 pitch tracker and the lowest-position rule, :func:`pitch_lowest_position`).
 
-Metrics (:mod:`offline_train.metrics`) are computed per take and averaged
+Metrics (:mod:`offline_train.evaluation.metrics`) are computed per take and averaged
 over takes; ``groups`` averages them per piece, performer, sound and
 condition — ``held_out_performer`` / ``held_out_sound`` mark test takes whose
 performer / sound never occurs in the training split, which is how
@@ -67,10 +67,10 @@ from models import labels as L
 from models import skeleton as S
 from models.baselines import STACK, uses_labels
 from models.networks import BowingFingeringNet, NetConfig
+from offline_train.training import train as TR
+from offline_train.training.data import DataError, Stats, Take, load_split
 
 from . import metrics as M
-from . import train as TR
-from .data import DataError, Stats, Take, load_split
 
 # ---------------------------------------------------------------- constants
 # pitch tracking + lowest-position baseline
@@ -110,7 +110,7 @@ class EvalError(RuntimeError):
 
 @dataclass
 class EvalTake:
-    """A test take with what the evaluation needs beyond :class:`offline_train.data.Take`."""
+    """A test take with what the evaluation needs beyond :class:`offline_train.training.data.Take`."""
 
     take: Take
     piece: str
@@ -189,7 +189,7 @@ def load_run(path: Path, device) -> Run:
     """Load ``motion.pt`` (and ``bf.pt`` when there) of a run folder; refuses mismatching configs."""
     path = Path(path)
     if not (path / "motion.pt").is_file():
-        raise EvalError(f"{path}: no motion.pt (expected a run folder of offline_train.train)")
+        raise EvalError(f"{path}: no motion.pt (expected a run folder of offline_train.training.train)")
     try:
         ckm = TR.load_checkpoint(path / "motion.pt", "motion", map_location=device)
         cfg = ckm["config_obj"]
@@ -326,7 +326,7 @@ def _merge_short_runs(values: np.ndarray, min_len: int) -> np.ndarray:
 def _fingering_table() -> np.ndarray:
     """(VIOLIN_HIGHEST_MIDI + 1, 3) int64: (string, position, finger) of the lowest-position rule
     per MIDI pitch; rows below the violin's range are unused."""
-    from .planner import lowest_position_fingering
+    from offline_train.dataset.planner import lowest_position_fingering
 
     tab = np.zeros((L.VIOLIN_HIGHEST_MIDI + 1, 3), np.int64)
     for p in range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1):
@@ -376,8 +376,9 @@ def pitch_lowest_position(audio: np.ndarray, sr: int, n_frames: int, fps: int,
                           mel: np.ndarray | None = None) -> np.ndarray:
     """The pitch-tracking baseline for bowing/fingering: (n_frames, 4) int8 codes.
 
-    Voiced frames: :func:`track_pitch` → MIDI → :func:`offline_train.planner.lowest_position_fingering`
-    → string, position, finger; unvoiced frames: "none" on every head.
+    Voiced frames: :func:`track_pitch` → MIDI →
+    :func:`offline_train.dataset.planner.lowest_position_fingering` → string, position, finger;
+    unvoiced frames: "none" on every head.
     Bow rule: a new stroke at every note start — the start of a voiced run, a
     change of tracked pitch, or a spectral-flux onset of ``mel`` (T, 128) raw
     log-mel, when given, at least :data:`ONSET_MIN_GAP_FRAMES` from another
@@ -692,7 +693,8 @@ def _plt():
 
 
 def plot_l1_groups(result: dict, path: Path) -> None:
-    """Grouped bars: L1 (mm) per joint group (:data:`offline_train.metrics.JOINT_GROUPS`) per model."""
+    """Grouped bars: L1 (mm) per joint group
+    (:data:`~offline_train.evaluation.metrics.JOINT_GROUPS`), per model."""
     plt = _plt()
     cols = {k: v for k, v in _models(result).items() if "L1_groups" in v}
     groups = list(M.JOINT_GROUPS)
@@ -783,8 +785,9 @@ def _name_path(spec: str, flag: str) -> tuple[str, Path]:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m offline_train.evaluate", description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="build_dataset output (or the authors' layout)")
+    ap = argparse.ArgumentParser(prog="python -m offline_train.evaluation.evaluate",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="a built dataset (or the authors' layout)")
     ap.add_argument("--causal", type=Path, required=True, help="causal stack run folder (bf.pt, motion.pt)")
     ap.add_argument("--bidirectional", type=Path, help="bidirectional stack run folder (the reference)")
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=RUN",

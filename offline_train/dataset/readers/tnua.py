@@ -11,7 +11,7 @@ double stop only on another string and with the same duration (as 99 % of
 the YTVF double stops are; this keeps the ten annotators' bars in step where
 a single-note bar is followed by a downbeat on a different string).
 Bar lengths are then inferred as for YTVF
-(:func:`offline_train.readers.ytvf.infer_bar_lengths`).
+(:func:`offline_train.dataset.readers.ytvf.infer_bar_lengths`).
 
 No bowing: every note has ``bow=None`` and ``slurred=False`` (the planner
 plans the bowing). String 0 (unknown) → string ``None`` (position and finger
