@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import FIXTURES
 
+from models import fingering as FG
 from models import labels as L
 from offline_train.dataset import planner as P
 from offline_train.dataset.readers import list_tnua, list_ytvf, read_tnua, read_ytvf
@@ -29,8 +30,8 @@ def melody(pitches, dur=0.5, **meta) -> Piece:
 
 def stopped_reach(s: int, p: int, f: int) -> tuple[int, int]:
     """Semitones above the open string that finger f reaches in position p (model's extremes)."""
-    spans = P.FINGER_SPANS_ST[f]
-    return int(P.INDEX_LOW_ST[p]) + min(spans), int(P.INDEX_HIGH_ST[p]) + max(spans)
+    spans = FG.FINGER_SPANS_ST[f]
+    return int(FG.INDEX_LOW_ST[p]) + min(spans), int(FG.INDEX_HIGH_ST[p]) + max(spans)
 
 
 # ---------------------------------------------------------------- candidates ---

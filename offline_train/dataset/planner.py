@@ -67,28 +67,21 @@ from functools import lru_cache
 import numpy as np
 
 from models import labels as L
+from models.fingering import (  # the hand-frame model (the module docstring's), shared with the engine
+    CONTRACTED,
+    EXTENDED,
+    INDEX_NOMINAL_ST,
+    N_FINGERS,
+    N_STRINGS,
+    NORMAL,
+    OPEN_MIDI,
+    stopped_placements,
+)
+from models.fingering import fingering_candidates as _fingering_candidates
 
 from .score import Note, Piece, PieceError
 
 # ---------------------------------------------------------------- constants ---
-N_STRINGS = 4
-N_FINGERS = 5  # open, index, middle, ring, pinky
-OPEN_MIDI = np.array([L.OPEN_STRING_MIDI[s] for s in range(N_STRINGS)])  # by string code E, A, D, G
-
-# index finger in positions 1st..12th, semitones above the open string (major-scale degrees)
-INDEX_NOMINAL_ST = np.array([2, 4, 5, 7, 9, 11, 12, 14, 16, 17, 19, 21])
-_NEXT_DEGREE_ST = 23  # the degree after the 12th position's
-# lowest / highest index placement per position: one semitone low, one high where a whole tone follows
-INDEX_LOW_ST = INDEX_NOMINAL_ST - 1
-INDEX_HIGH_ST = INDEX_NOMINAL_ST + (np.diff(np.append(INDEX_NOMINAL_ST, _NEXT_DEGREE_ST)) == 2)
-# semitones from the index finger to finger f (1..4) → kind of hand shape: 0 normal, 1 contracted, 2 extended
-FINGER_SPANS_ST: dict[int, dict[int, int]] = {
-    1: {0: 0},
-    2: {1: 0, 2: 0},
-    3: {2: 1, 3: 0, 4: 0},
-    4: {4: 1, 5: 0, 6: 2},
-}
-NORMAL, CONTRACTED, EXTENDED = 0, 1, 2
 HARMONIC_NATURAL, HARMONIC_ARTIFICIAL = 1, 2  # Note.harmonic
 # natural harmonic sounding k semitones above the open string → semitones above it where a finger touches
 NATURAL_HARMONIC_TOUCH_ST = {12: (12,), 19: (7, 19), 24: (5, 24), 28: (4,), 31: (3,)}
@@ -250,45 +243,16 @@ def _candidates(pitch: int) -> tuple[np.ndarray, np.ndarray]:
     Of the index placements and spans that reach the pitch, the one with the
     least strain (index offset + contraction/extension) describes the placement.
     """
-    rows: list[tuple[int, int, int]] = []
-    feats: list[np.ndarray] = []
-    for s in range(N_STRINGS):
-        o = pitch - int(OPEN_MIDI[s])
-        if o < 1:
-            continue
-        for p in range(L.N_POSITIONS):
-            for f, spans in FINGER_SPANS_ST.items():
-                best: tuple[int, int, int] | None = None  # (strain, index offset, shape)
-                for d, shape in spans.items():
-                    b = o - d
-                    if INDEX_LOW_ST[p] <= b <= INDEX_HIGH_ST[p]:
-                        off = abs(b - int(INDEX_NOMINAL_ST[p]))
-                        cand = (off + (shape != NORMAL), off, shape)
-                        best = cand if best is None or cand < best else best
-                if best is not None:
-                    rows.append((s, p, f))
-                    feats.append(_base_features(s, p, f, best[1], best[2]))
-    return (
-        np.array(rows, dtype=np.int64).reshape(-1, 3),
-        np.array(feats, dtype=np.float64).reshape(-1, len(UNARY_FEATURES)),
-    )
+    rows, offs, shapes = stopped_placements(pitch)
+    feats = [_base_features(int(s), int(p), int(f), int(off), int(shape))
+             for (s, p, f), off, shape in zip(rows, offs, shapes, strict=True)]
+    return rows, np.array(feats, dtype=np.float64).reshape(-1, len(UNARY_FEATURES))
 
 
 def fingering_candidates(pitch: int) -> list[tuple[int, int, int]]:
-    """Every (string, position, finger) that can play ``pitch`` (MIDI), as §4 codes.
-
-    Stopped notes follow the hand-frame model of the module docstring; an open
-    string (finger 0) is listed once per hand position (0..11) when ``pitch`` is
-    exactly that open string. Sorted by string, position, finger; empty when the
-    pitch is outside the violin (below open G or above the top of the E string).
-    """
-    pitch = _check_pitch(pitch)
-    stopped, _ = _candidates(pitch)
-    out: list[tuple[int, int, int]] = [(int(s), int(p), int(f)) for s, p, f in stopped]
-    for s in range(N_STRINGS):
-        if pitch == OPEN_MIDI[s]:
-            out.extend((s, p, L.OPEN) for p in range(L.N_POSITIONS))
-    return sorted(out)
+    """Every (string, position, finger) that can play ``pitch`` (MIDI), as §4 codes
+    (:func:`models.fingering.fingering_candidates`; a non-integer pitch is a PieceError here)."""
+    return _fingering_candidates(_check_pitch(pitch))
 
 
 def lowest_position_fingering(pitch: int) -> tuple[int, int, int]:

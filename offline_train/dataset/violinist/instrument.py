@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from offline_train.dataset.planner import FINGER_SPANS_ST, INDEX_NOMINAL_ST
+from models.fingering import FINGER_SPANS_ST, INDEX_NOMINAL_ST
 
 from . import kinematics as K
 

@@ -1,0 +1,189 @@
+"""Fingering that sounds the note: string, position and finger decoded jointly (DESIGN.md §8b).
+
+For the pitch that sounds there are only a few playable (string, position, finger) placements
+(:mod:`models.fingering`: an open string, or a stopped note on the strings that reach it, in a
+position or two each). The decoder chooses among them, frame by frame and causally, the way a
+violinist or a fingering HMM would:
+
+- **what the network hears**: the log posteriors of the placement's string, position and finger
+  (the bowing/fingering network's, which carry the timbre cue for the string and the hand's place);
+- **what the hand costs**: a small prior against high positions and strained hand shapes, and for a
+  change from the previous placement a cost per hand shift (plus per semitone of travel) and per
+  string crossed — an online max-product (Viterbi) recursion over the placements of successive notes;
+- **hysteresis**: the heard note changes only when the pitch leaves it by more than half a semitone
+  plus :attr:`DecoderConfig.note_hysteresis_st` (vibrato does not change the note), and within a note
+  another placement takes over only when its score is :attr:`DecoderConfig.hysteresis` better.
+
+So the emitted fingering always plays the heard note, and it changes with the notes, not with every
+flicker of the posteriors. A pitch is *heard* when the tracker is confident and the pitch lies on
+the violin (open G to the top of the E string: mains hum, room tone and most noise are not heard).
+Where none is heard:
+
+- *silence* (the network's "none" for the string is the likeliest): "none" on every head;
+- *playing but unheard* (an attack before the tracker locks, a noisy bow change): the last decoded
+  fingering is held for :attr:`DecoderConfig.hold_s`, then the network's own answer per head;
+- *a double stop*: the tracker hears one pitch (usually the upper or louder note), and the
+  decoder places that one.
+
+numpy only; about 10–20 µs a frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from models import fingering as FG
+from models import labels as L
+from models.modelfile import FINGERING_DIM, FINGERING_HEADS
+
+N_STATES = FG.N_STRINGS * L.N_POSITIONS * FG.N_FINGERS  # every (string, position, finger)
+_OFFSET = {h: sum(L.N_CLASSES[g] for g in FINGERING_HEADS[:i]) for i, h in enumerate(FINGERING_HEADS)}
+
+
+def state_index(string: int, position: int, finger: int) -> int:
+    return (string * L.N_POSITIONS + position) * FG.N_FINGERS + finger
+
+
+_S = np.repeat(np.arange(FG.N_STRINGS), L.N_POSITIONS * FG.N_FINGERS)
+_P = np.tile(np.repeat(np.arange(L.N_POSITIONS), FG.N_FINGERS), FG.N_STRINGS)
+_F = np.tile(np.arange(FG.N_FINGERS), FG.N_STRINGS * L.N_POSITIONS)
+_HAND_ST = FG.INDEX_NOMINAL_ST[_P].astype(np.float64)  # where the hand is, semitones above the nut
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """The decoder's costs (in nats, against log posteriors) and timings."""
+
+    shift: float = 2.0  # a change of hand position
+    shift_per_st: float = 0.25  # and per semitone the hand travels
+    crossing: float = 0.6  # per string crossed
+    hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
+    note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
+    hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
+    min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
+    position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
+    strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand
+    posterior_floor: float = 1e-4  # log posteriors are floored here: one head cannot veto a placement
+    a4_hz: float = 440.0
+
+    def __post_init__(self) -> None:
+        for name in ("shift", "shift_per_st", "crossing", "hysteresis", "note_hysteresis_st", "hold_s",
+                     "position_cost", "strain_cost"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
+        if not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"decoder min_confidence must be in [0, 1], got {self.min_confidence!r}")
+        if not 0 < self.posterior_floor < 1 or not self.a4_hz > 0:
+            raise ValueError("decoder posterior_floor must be in (0, 1) and a4_hz > 0")
+
+
+def _candidates(pitch: int, cfg: DecoderConfig) -> tuple[np.ndarray, np.ndarray]:
+    """State indices that play ``pitch`` and their prior costs."""
+    rows, offs, shapes = FG.stopped_placements(pitch)
+    idx = [state_index(int(s), int(p), int(f)) for s, p, f in rows]
+    cost = [cfg.position_cost * int(p) + cfg.strain_cost * (int(o) + (int(sh) != FG.NORMAL))
+            for (_, p, _), o, sh in zip(rows, offs, shapes, strict=True)]
+    for s in range(FG.N_STRINGS):
+        if pitch == FG.OPEN_MIDI[s]:
+            for p in range(L.N_POSITIONS):
+                idx.append(state_index(s, p, L.OPEN))
+                cost.append(cfg.position_cost * p)
+    return np.array(idx, dtype=np.int64), np.array(cost, dtype=np.float64)
+
+
+class FingeringDecoder:
+    """Per frame: the heard pitch and the network's posteriors → the (string, position, finger) played.
+
+    :meth:`push` takes the frame's f0 (Hz, 0 when unvoiced), the tracker's confidence and the
+    network's posteriors per head, and returns the codes and the ``fingering`` row the step graph's
+    motion network plays (:func:`models.modelfile.fingering_of` layout).
+    """
+
+    def __init__(self, fps: float, config: DecoderConfig | None = None) -> None:
+        self.cfg = config or DecoderConfig()
+        self.hold_frames = int(round(self.cfg.hold_s * fps))
+        pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
+        self._cands = {p: _candidates(p, self.cfg) for p in pitches}
+        self._log_floor = math.log(self.cfg.posterior_floor)
+        self.reset()
+
+    def reset(self) -> None:
+        self.note: int | None = None  # the heard note (MIDI)
+        self.chosen: int | None = None  # the state emitted last while a note was heard
+        self._prev: np.ndarray | None = None  # the previous note frame's candidate states …
+        self._delta: np.ndarray | None = None  # … and their scores
+        self._unheard = 0
+        self.decoded = 0  # frames placed among the heard note's fingerings
+        self.held = 0  # frames that kept the last fingering through a gap in the pitch
+        self.fallback = 0  # frames answered by the network's own codes (playing, no pitch for long)
+
+    # ------------------------------------------------------------------ per frame
+    def push(self, f0_hz: float, confidence: float,
+             posteriors: dict[str, np.ndarray]) -> tuple[int, int, int]:
+        """One frame → its (string, position, finger) codes (§4; "none" codes in silence)."""
+        ps = posteriors["string"]
+        note = self._heard_note(f0_hz, confidence)
+        if note is None and int(np.argmax(ps)) == L.NONE["string"]:
+            self.note, self.chosen, self._unheard = None, None, 0
+            return L.NONE["string"], L.NONE["position"], L.NONE["finger"]
+        if note is None:
+            self._unheard += 1
+            if self.chosen is not None and self._unheard <= self.hold_frames:
+                self.held += 1
+                return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
+            self.fallback += 1
+            self.chosen = None
+            return (int(np.argmax(ps)), int(np.argmax(posteriors["position"])),
+                    int(np.argmax(posteriors["finger"])))
+        self._unheard = 0
+        self.decoded += 1
+        j = self._decode(note, posteriors)
+        return int(_S[j]), int(_P[j]), int(_F[j])
+
+    def _heard_note(self, f0_hz: float, confidence: float) -> int | None:
+        if not (f0_hz > 0 and confidence >= self.cfg.min_confidence and math.isfinite(f0_hz)):
+            self.note = None
+            return None
+        midi = 69.0 + 12.0 * math.log2(f0_hz / self.cfg.a4_hz)
+        if self.note is None or abs(midi - self.note) > 0.5 + self.cfg.note_hysteresis_st:
+            self.note = int(round(midi))
+        return self.note if self.note in self._cands else None
+
+    def _decode(self, note: int, post: dict[str, np.ndarray]) -> int:
+        cfg, floor = self.cfg, self._log_floor
+        states, prior = self._cands[note]
+        s, p, f = _S[states], _P[states], _F[states]
+        emit = (np.maximum(np.log(np.maximum(post["string"][s], 1e-30)), floor)
+                + np.maximum(np.log(np.maximum(post["position"][p], 1e-30)), floor)
+                + np.maximum(np.log(np.maximum(post["finger"][f], 1e-30)), floor) - prior)
+        if self._prev is None:
+            delta = emit
+        else:
+            i = self._prev
+            trans = (cfg.shift * (_P[i][:, None] != p[None, :])
+                     + cfg.shift_per_st * np.abs(_HAND_ST[i][:, None] - _HAND_ST[states][None, :])
+                     + cfg.crossing * np.abs(_S[i][:, None] - s[None, :]))
+            delta = emit + np.max(self._delta[:, None] - trans, axis=0)
+        delta = delta - delta.max()
+        self._prev, self._delta = states, delta
+        best = int(states[int(np.argmax(delta))])
+        if self.chosen is not None:
+            at = np.flatnonzero(states == self.chosen)
+            if at.size and delta[at[0]] >= -cfg.hysteresis:
+                return self.chosen
+        self.chosen = best
+        return best
+
+
+def fingering_row(string: int, position: int, finger: int, out: np.ndarray | None = None) -> np.ndarray:
+    """The one-hot ``fingering`` row (24,) of codes (string, position, finger) for the step graph."""
+    row = np.zeros(FINGERING_DIM, np.float32) if out is None else out
+    row.fill(0.0)
+    row[_OFFSET["string"] + string] = 1.0
+    row[_OFFSET["finger"] + finger] = 1.0
+    row[_OFFSET["position"] + position] = 1.0
+    return row

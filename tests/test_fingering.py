@@ -1,0 +1,154 @@
+"""The fingering decoder (realtime.fingering) and the hand-frame model it shares with the planner."""
+
+import math
+
+import numpy as np
+import pytest
+
+from models import fingering as FG
+from models import labels as L
+from models.modelfile import fingering_of
+from realtime.fingering import DecoderConfig, FingeringDecoder, fingering_row
+
+FPS = 60
+
+
+def hz(midi: float) -> float:
+    return 440.0 * 2 ** ((midi - 69) / 12)
+
+
+def post(string=None, position=None, finger=None, sharp=0.6):
+    """Posteriors leaning ``sharp`` towards the given codes (uniform elsewhere; None: uniform)."""
+    out = {}
+    for head, code in (("string", string), ("position", position), ("finger", finger)):
+        n = L.N_CLASSES[head]
+        p = np.full(n, (1 - sharp) / (n - 1) if code is not None else 1.0 / n)
+        if code is not None:
+            p[code] = sharp
+        out[head] = p
+    return out
+
+
+def silent():
+    return post(L.NONE["string"], L.NONE["position"], L.NONE["finger"], sharp=0.9)
+
+
+def run(dec, frames):
+    return [dec.push(f0, conf, p) for f0, conf, p in frames]
+
+
+# ----------------------------------------------------------------------------- the hand-frame model
+def test_candidates_and_their_pitches_agree():
+    for pitch in range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1):
+        cands = FG.fingering_candidates(pitch)
+        assert cands, pitch
+        for c in cands:
+            assert pitch in FG.pitches_of(*c)
+    assert FG.fingering_candidates(54) == [] and FG.pitches_of(4, 12, 5) == frozenset()
+    # A on the A string, 1st position: open; B: index; C#: middle (high 2), D: ring
+    assert (L.A, 0, 0) in FG.fingering_candidates(69) and (L.A, 0, 1) in FG.fingering_candidates(71)
+    assert (L.A, 0, 2) in FG.fingering_candidates(73) and (L.A, 0, 3) in FG.fingering_candidates(74)
+    with pytest.raises(ValueError, match="MIDI pitch as an integer"):
+        FG.fingering_candidates(69.5)
+
+
+def test_the_planner_uses_the_same_model():
+    from offline_train.dataset import planner
+
+    for pitch in (55, 62, 69, 71, 80, 95):
+        assert planner.fingering_candidates(pitch) == FG.fingering_candidates(pitch)
+
+
+# ----------------------------------------------------------------------------- decoding
+def test_a_scale_is_played_where_the_network_hears_it_and_every_code_sounds_its_note():
+    dec = FingeringDecoder(FPS)
+    notes = [69, 71, 73, 74, 76, 78, 80, 81]  # A major up the A string (the network hears the A string)
+    frames = [(hz(n), 0.9, post(L.A, 0 if n < 76 else 2)) for n in notes for _ in range(12)]
+    got = run(dec, frames)
+    for (s, p, f), n in zip(got, np.repeat(notes, 12), strict=True):
+        assert n in FG.pitches_of(s, p, f), (n, s, p, f)
+    assert all(s == L.A for s, _, _ in got)
+    assert got[0] == (L.A, 0, L.OPEN) and got[12] == (L.A, 0, 1)
+    assert dec.decoded == len(frames) and dec.held == dec.fallback == 0
+
+
+def test_the_string_follows_the_network_among_the_placements_of_the_note():
+    # D5 (74) on the D string (4th position, 3rd finger area) vs the A string (1st position, ring)
+    for string in (L.A, L.D, L.G):
+        dec = FingeringDecoder(FPS)
+        got = run(dec, [(hz(74), 0.9, post(string, sharp=0.8))] * 10)
+        assert {s for s, _, _ in got} == {string}, (string, got[:2])
+        assert all(74 in FG.pitches_of(*g) for g in got)
+
+
+def test_vibrato_does_not_change_the_note_and_flickering_posteriors_do_not_change_the_fingering():
+    dec = FingeringDecoder(FPS)
+    t = np.arange(120) / FPS
+    midi = 71 + 0.45 * np.sin(2 * np.pi * 6 * t)  # ±0.45 semitone vibrato at 6 Hz
+    rng = np.random.default_rng(0)
+    frames = [(hz(m), 0.9, post([L.A, L.D][rng.integers(2)], 0, 1, sharp=0.45)) for m in midi]
+    got = run(dec, frames)
+    assert dec.note == 71
+    assert len(set(got)) == 1 and 71 in FG.pitches_of(*got[0])
+
+
+def test_a_clearly_better_placement_takes_over_past_the_hysteresis():
+    dec = FingeringDecoder(FPS)
+    got = run(dec, [(hz(74), 0.9, post(L.A, sharp=0.8))] * 10
+              + [(hz(74), 0.9, post(L.D, 3, sharp=0.99))] * 30)
+    assert got[0][0] == L.A and got[-1][0] == L.D
+    changes = sum(a != b for a, b in zip(got, got[1:], strict=False))
+    assert changes == 1
+
+
+def test_shifts_cost_so_the_hand_stays_in_position_when_the_network_is_unsure():
+    dec = FingeringDecoder(FPS)
+    # up to 3rd position on the A string for D5 E5 F#5 (clear), then G5 with no preference:
+    # G5 on the A string in 3rd position (no shift) rather than on the E string in 1st
+    frames = [(hz(n), 0.9, post(L.A, 2, sharp=0.9)) for n in (74, 76, 78) for _ in range(10)]
+    frames += [(hz(79), 0.9, post())] * 10
+    got = run(dec, frames)
+    assert got[-1][:2] == (L.A, 2), got[-1]
+
+
+def test_unheard_frames_while_playing_hold_then_fall_back_and_silence_is_none():
+    cfg = DecoderConfig(hold_s=0.1)  # 6 frames at 60 fps
+    dec = FingeringDecoder(FPS, cfg)
+    playing_d = post(L.D, 5, 4, sharp=0.7)
+    got = run(dec, [(hz(71), 0.9, post(L.A, 0, 1))] * 5 + [(0.0, 0.0, playing_d)] * 10
+              + [(0.0, 0.1, silent())] * 3)
+    assert got[4] == (L.A, 0, 1)
+    assert got[5:11] == [(L.A, 0, 1)] * 6  # held through the gap
+    assert got[11:15] == [(L.D, 5, 4)] * 4  # then the network's own answer
+    assert got[15:] == [(L.NONE["string"], L.NONE["position"], L.NONE["finger"])] * 3
+    assert (dec.held, dec.fallback, dec.decoded) == (6, 4, 5)
+
+
+def test_low_confidence_and_pitches_off_the_violin_are_not_heard():
+    dec = FingeringDecoder(FPS)
+    none = (L.NONE["string"], L.NONE["position"], L.NONE["finger"])
+    for f0, conf in ((hz(71), 0.3), (50.0, 0.95), (60.0, 0.99), (120.0, 0.9), (180.0, 0.9), (5000.0, 0.9),
+                     (math.nan, 0.9), (-440.0, 0.9), (0.0, 1.0)):
+        assert dec.push(f0, conf, silent()) == none, (f0, conf)
+    assert dec.decoded == 0
+
+
+def test_a_heard_pitch_is_placed_even_where_the_network_says_silence():
+    dec = FingeringDecoder(FPS)
+    s, p, f = dec.push(hz(76), 0.9, silent())
+    assert 76 in FG.pitches_of(s, p, f)
+
+
+def test_the_fingering_row_is_the_one_hot_of_the_codes():
+    row = fingering_row(L.D, 4, 2)
+    one = {h: np.eye(L.N_CLASSES[h], dtype=np.float32)[c] for h, c in (("string", L.D), ("position", 4),
+                                                                        ("finger", 2))}
+    np.testing.assert_array_equal(row, fingering_of(one))
+    assert row.sum() == 3
+
+
+@pytest.mark.parametrize("field,value", [("shift", -1.0), ("hysteresis", math.inf), ("min_confidence", 1.5),
+                                         ("posterior_floor", 0.0)])
+def test_bad_settings_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        DecoderConfig(**{field: value})
