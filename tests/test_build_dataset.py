@@ -205,3 +205,104 @@ def test_missing_fluidsynth_is_a_clear_error_before_any_work(tmp_path, capsys, m
     err = capsys.readouterr().err
     assert "--renderer fluidsynth" in err and "libfluidsynth3" in err
     assert not out.exists()  # nothing started, nothing half-written
+
+
+# --- real notes and rooms -------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def real_dir(tmp_path_factory):
+    """A --real folder in the Iowa/rooms layout: a synthetic sample library and six synthetic rooms."""
+    from test_augment import write_rooms
+    from test_render_sampler import write_library
+
+    root = tmp_path_factory.mktemp("real")
+    write_library(root / "iowa_violin")
+    write_rooms(root / "rooms")
+    return root
+
+
+@pytest.fixture(scope="session")
+def built_real(real_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds_real")
+    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "sampler", "--real",
+                 str(real_dir), "--room-holdout", "room_00,room_01", "--seed", "7", "--jobs", "1"])
+    assert rc == 0
+    return out
+
+
+def test_sampler_build_plays_each_note_from_its_string_and_never_a_held_out_one(built_real):
+    summary = json.loads((built_real / "summary.json").read_text())
+    au = summary["audio"]
+    held = set(au["sampler"]["held_out"])
+    assert held == {"synth_G_58.flac", "synth_D_65.flac", "synth_A_72.flac", "synth_E_80.flac"}  # every-3
+    assert au["sampler"]["holdout"] == "every-3" and au["sampler"]["takes"] == summary["performances"] == 5
+    played = set(au["sampler"]["files_played"])
+    assert played and not played & held
+    col = list(B.NOTE_COLUMNS)
+    for f in _files(built_real):
+        with np.load(f) as z:
+            assert str(z["sound"]).startswith("sampler:")
+            files, per_note, notes = set(z["sampler_files"].tolist()), z["note_samples"], z["notes"]
+            assert files <= played and len(per_note) == len(notes)
+            for name, n in zip(per_note, notes, strict=True):
+                if n[col.index("bow")] == -1:  # pizzicato: no sample
+                    assert name == ""
+                    continue
+                assert name in files
+                code = {"G": L.G, "D": L.D, "A": L.A, "E": L.E}[str(name).split("_")[1]]
+                assert code == n[col.index("string")]
+            info = json.loads(str(z["render_info"]))
+            assert sum(info["articulations"].values()) > 0
+
+
+def test_real_rooms_held_out_never_train(built_real, real_dir):
+    summary = json.loads((built_real / "summary.json").read_text())
+    rooms = summary["audio"]["rooms"]
+    assert rooms["kind"] == "real" and rooms["held_out"] == ["room_00", "room_01"]
+    assert set(rooms["train"]) == {f"room_{i:02d}" for i in range(2, 6)}
+    for f in _files(built_real):
+        with np.load(f) as z:
+            aug = json.loads(str(z["augment"]))
+            room = str(z["room"])
+            assert aug["room"]["kind"] == "real" and aug["room"]["name"] == room
+            assert 0 < aug["room"]["wet"] <= 1 and aug["mic"] and aug["noise"]["noise_dbfs"] < 0
+            if f.parent.name != "test":
+                assert room not in rooms["held_out"], f.name
+            if aug["codec"] is not None:
+                assert aug["codec"]["codec"] in ("mp3", "opus")
+    # the job plan: over many pieces train/validation never draw a held-out room, test takes do
+    pieces = [B.PieceRef(f"ytvf:p{i}", "ytvf", (f"p{i}.csv",)) for i in range(40)]
+    splits = B.assign_splits(pieces, 0)
+    jobs = B.make_jobs(pieces, splits, ["a", "b", "c"], ["sampler:iowa", "fluid:violin", "builtin:warm"],
+                       takes=2, seed=0, fps=60, out="o", weights=B.sound_weights(
+                           ["sampler:iowa", "fluid:violin", "builtin:warm"], 0.6),
+                       rooms=(("r2", "r3", "r4"), ("r0", "r1")))
+    assert all(j.room in ("r2", "r3", "r4") for j in jobs if j.split != "test")
+    test_rooms = [j.room for j in jobs if j.split == "test"]
+    assert {"r0", "r1"} & set(test_rooms) and {"r2", "r3", "r4"} & set(test_rooms)
+    drawn = [j.sound for j in jobs if j.sound != "builtin:warm"]  # builtin:warm is the held-out sound
+    assert 0.62 < np.mean([s == "sampler:iowa" for s in drawn]) < 0.88  # 0.6 / (0.6 + 0.2) = 0.75
+
+
+def test_real_data_options_are_clear_errors_before_any_work(tmp_path, capsys, monkeypatch, real_dir):
+    base = ["--ytvf", str(FIXTURES / "ytvf"), "--out", str(tmp_path / "o")]
+    assert B.main([*base, "--renderer", "sampler"]) == 2
+    assert "--real DIR" in capsys.readouterr().err
+    assert B.main([*base, "--renderer", "builtin", "--rooms", "real"]) == 2
+    assert "--rooms real" in capsys.readouterr().err
+    assert B.main([*base, "--renderer", "builtin", "--real", str(tmp_path / "nope")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    rc = B.main([*base, "--renderer", "sampler", "--real", str(real_dir), "--sampler-holdout", "x.flac"])
+    assert rc == 2
+    assert "not found" in capsys.readouterr().err
+    import offline_train.dataset.render.augment as A
+
+    monkeypatch.setattr(A.shutil, "which", lambda name: None)
+    assert B.main([*base, "--renderer", "builtin", "--codec-probability", "0.5"]) == 2
+    assert "ffmpeg" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_mixed_without_real_data_keeps_the_old_pool():
+    pool = B.sound_pool("mixed")
+    assert not any(s.startswith("sampler:") for s in pool) and "builtin:warm" in pool
+    assert B.sound_weights(pool, 0.5) is None

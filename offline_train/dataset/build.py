@@ -1,7 +1,9 @@
 """Build the training data: annotated notes → played → rendered audio + labels + joints.
 
     python -m offline_train.dataset.build --ytvf DIR [--tnua DIR] [--music21 N] --out DIR
-        [--fps 60] [--seed S] [--renderer fluidsynth|builtin|mixed] [--pieces K] [--takes N] [--jobs J]
+        [--fps 60] [--seed S] [--renderer fluidsynth|builtin|sampler|mixed] [--pieces K] [--takes N]
+        [--jobs J] [--real DIR] [--sampler-holdout SPEC] [--sampler-share P] [--rooms auto|real|synthetic]
+        [--room-holdout SPEC] [--codec-probability P] [--no-mic]
 
 One ``.npz`` per performance under ``OUT/{train,validation,test}/``; the split
 is by piece (all takes and all TNUA annotators of one piece land together),
@@ -9,6 +11,17 @@ per source, deterministic from the seed. Test pieces get two extra takes: one
 by a performer and one with a violin sound that train/validation never use,
 for the cross-performer and new-timbre evaluations. Files are written to a
 temporary name and renamed, so OUT never holds a half-written file.
+
+Sound: ``--real DIR`` (the folder with ``iowa_violin/`` and ``rooms/``, e.g.
+``DATA/real``) makes the real-note sampler available (``--renderer sampler``, and
+``mixed`` then plays ``--sampler-share`` of the takes with it) and puts every take,
+whatever its renderer, through a real room (``--rooms``). Held out, never heard in
+any take: the sampler notes of ``--sampler-holdout`` (default every third note per
+string) — and never in a train or validation take: the rooms of ``--room-holdout``
+(half the test takes use them). Every take also gets a microphone's colour and, with
+``--codec-probability`` (default 0.3 where ffmpeg is installed), a lossy mp3/opus round
+trip realigned to the original timing. ``summary.json`` records all of it under
+``audio``; each file under ``augment``, ``room``, ``sampler_files``, ``note_samples``.
 
 Keys of each file (arrays, shapes, units):
 
@@ -24,7 +37,13 @@ Keys of each file (arrays, shapes, units):
 ``notes``        (M, 10) float64     :data:`NOTE_COLUMNS`, one row per played note
 ``performer``, ``source``, ``name``, ``piece``, ``split``, ``sound``: str
 ``take``, ``seed``: int; ``tempo_bpm``: float; ``augment``: JSON str
+``room``         str                 the real room's name ("" for a synthetic room)
 ===============  ==================  ===========================================
+
+and what played it: ``sampler_files`` (K,) str, the real note files of the take
+(empty when not the sampler); ``note_samples`` (M,) str, the file that played each
+row of ``notes`` ("" where none); ``render_info`` JSON str, the sampler's
+articulation counts and largest pitch shift (``{}`` otherwise).
 """
 
 from __future__ import annotations
@@ -54,6 +73,9 @@ VALIDATION_FRACTION = 0.10
 NOTE_COLUMNS = ("start_s", "end_s", "pitch", "string", "position", "finger", "bow", "velocity",
                 "new_stroke", "chord")  # bow: -1 for pizzicato
 HOLDOUT_PERFORMER_INDEX = -1  # the last performer in PERFORMERS is kept out of train/validation
+REAL_NOTES, REAL_ROOMS = "iowa_violin", "rooms"  # folders under --real
+SAMPLER_SHARE = 0.5  # share of takes the sampler plays in --renderer mixed (when --real has the notes)
+HELD_OUT_ROOM_SHARE = 0.5  # share of test takes in a held-out room
 SANITY_MAX_SPEED = 8.0  # m/s, reported per file
 SANITY_BONE_TOL = 1e-4  # m
 
@@ -70,6 +92,30 @@ class PieceRef:
 
 
 @dataclass(frozen=True)
+class AudioSettings:
+    """How takes sound beyond the renderer: real notes and rooms, microphone, codec (see the module notes).
+
+    ``real``: the folder with ``iowa_violin/`` and ``rooms/`` ("" = none);
+    ``sampler_held_out`` / ``room_held_out``: resolved names.
+    """
+
+    real: str = ""
+    sampler_held_out: tuple[str, ...] = ()
+    rooms: str = "synthetic"  # "real" or "synthetic"
+    room_held_out: tuple[str, ...] = ()
+    mic: bool = False
+    codec_probability: float = 0.0
+
+    @property
+    def notes_dir(self) -> Path:
+        return Path(self.real) / REAL_NOTES
+
+    @property
+    def rooms_dir(self) -> Path:
+        return Path(self.real) / REAL_ROOMS
+
+
+@dataclass(frozen=True)
 class Job:
     piece: PieceRef
     ref: str
@@ -80,6 +126,8 @@ class Job:
     seed: int
     fps: int
     out: str
+    audio: AudioSettings = AudioSettings()
+    room: str = ""  # a real room's name; "" = a synthetic room
 
     @property
     def stem(self) -> str:
@@ -131,16 +179,25 @@ def assign_splits(pieces: list[PieceRef], seed: int) -> dict[str, str]:
     return out
 
 
-def sound_pool(renderer: str) -> list[str]:
+def sound_pool(renderer: str, real_notes: Path | None = None) -> list[str]:
+    """The sounds of ``renderer``; the sampler's first (so that the held-out sound, the last, is never it)."""
     from .render import RenderError, available_sounds
 
-    kinds = {"builtin": ["builtin"], "fluidsynth": ["fluidsynth"], "mixed": ["fluidsynth", "builtin"]}
+    kinds = {"builtin": ["builtin"], "fluidsynth": ["fluidsynth"], "sampler": ["sampler"],
+             "mixed": ["sampler", "fluidsynth", "builtin"]}
     if renderer not in kinds:
         raise BuildError(f"--renderer must be one of {sorted(kinds)}, got {renderer!r}")
     pool: list[str] = []
     for k in kinds[renderer]:
         try:
-            pool += available_sounds(k)
+            if k == "sampler":
+                if renderer == "sampler" and real_notes is None:
+                    raise RenderError("the sampler plays real violin notes: pass --real DIR (the folder "
+                                      f"holding {REAL_NOTES}/notes.csv and {REAL_ROOMS}/, e.g. DATA/real)")
+                if real_notes is not None:
+                    pool += available_sounds(k, real_notes=real_notes)
+            else:
+                pool += available_sounds(k)
         except RenderError as e:
             raise BuildError(f"--renderer {renderer}: {e}") from e
     if not pool:
@@ -148,27 +205,68 @@ def sound_pool(renderer: str) -> list[str]:
     return pool
 
 
-def make_jobs(pieces, splits, performers, sounds, *, takes, seed, fps, out) -> list[Job]:
-    """Takes per piece; performer and sound drawn per take; extra held-out takes on test pieces."""
+def sound_weights(sounds: list[str], sampler_share: float) -> list[float] | None:
+    """Draw weights giving the sampler's sounds ``sampler_share`` of the takes; None (uniform) when the pool
+    is all sampler or has none."""
+    from .render import SAMPLER_PREFIX
+
+    n_s = sum(s.startswith(SAMPLER_PREFIX) for s in sounds)
+    if n_s in (0, len(sounds)):
+        return None
+    other = (1.0 - sampler_share) / (len(sounds) - n_s)
+    return [sampler_share / n_s if s.startswith(SAMPLER_PREFIX) else other for s in sounds]
+
+
+def choose_room(rooms: tuple[tuple[str, ...], tuple[str, ...]] | None, split: str,
+                rng: np.random.Generator) -> str:
+    """A take's real room: train and validation takes never get a held-out one; test takes get one with
+    :data:`HELD_OUT_ROOM_SHARE`. "" (synthetic) without real rooms."""
+    if rooms is None:
+        return ""
+    train, held = rooms
+    use_held = split == "test" and bool(held) and rng.uniform() < HELD_OUT_ROOM_SHARE
+    pool = held if use_held or not train else train
+    return pool[int(rng.integers(len(pool)))]
+
+
+def make_jobs(pieces, splits, performers, sounds, *, takes, seed, fps, out, weights=None, rooms=None,
+              audio: AudioSettings | None = None) -> list[Job]:
+    """Takes per piece; performer and sound drawn per take; extra held-out takes on test pieces.
+
+    ``weights``: draw probabilities of ``sounds`` (:func:`sound_weights`; None: uniform); ``rooms``:
+    (train rooms, held-out rooms) to draw each take's room from (:func:`choose_room`), None: synthetic.
+    """
     if len(performers) < 2 or len(sounds) < 2:
         hold_perf, hold_sound = None, None
     else:
         hold_perf, hold_sound = performers[HOLDOUT_PERFORMER_INDEX], sounds[-1]
     seen_perf = [p for p in performers if p != hold_perf]
     seen_sound = [s for s in sounds if s != hold_sound]
+    p_sound = None
+    if weights is not None:
+        w = np.array([wt for s, wt in zip(sounds, weights, strict=True) if s != hold_sound], dtype=np.float64)
+        p_sound = w / w.sum()
+
+    def draw_sound(rng: np.random.Generator) -> str:
+        if p_sound is None:
+            return seen_sound[rng.integers(len(seen_sound))]
+        return seen_sound[int(rng.choice(len(seen_sound), p=p_sound))]
+
     jobs: list[Job] = []
     for pi, piece in enumerate(pieces):
         split = splits[piece.key]
         for ri, ref in enumerate(piece.refs):
             rng = np.random.default_rng([seed, pi, ri])
-            plan = [(t, seen_perf[rng.integers(len(seen_perf))], seen_sound[rng.integers(len(seen_sound))])
-                    for t in range(takes)]
+            plan: list[tuple] = [(t, seen_perf[rng.integers(len(seen_perf))], draw_sound(rng))
+                                 for t in range(takes)]
             if split == "test" and hold_perf is not None:
-                plan.append((takes, hold_perf, seen_sound[rng.integers(len(seen_sound))]))
+                plan.append((takes, hold_perf, draw_sound(rng)))
                 plan.append((takes + 1, seen_perf[rng.integers(len(seen_perf))], hold_sound))
+            room_rng = np.random.default_rng([seed, pi, ri, 0x524F4F4D])  # its own stream: seeds unchanged
             for take, perf, sound in plan:
-                jobs.append(Job(piece, ref, split, take, perf, sound,
-                                int(rng.integers(2**31)) ^ take, fps, str(out)))
+                jobs.append(Job(piece, ref, split, take, perf, sound, int(rng.integers(2**31)) ^ take, fps,
+                                str(out), audio if audio is not None else AudioSettings(),
+                                choose_room(rooms, split, room_rng)))
     return jobs
 
 
@@ -207,26 +305,37 @@ def build_one(job: Job) -> dict:
     """Make and write one performance; returns a summary row (status 'ok' or 'skipped')."""
     from .performance import frame_labels, interpret
     from .planner import plan
-    from .render import RenderError, render
-    from .render.augment import augment
+    from .render import SAMPLER_PREFIX, RenderError, render
+    from .render.augment import AugmentError, augment, load_room_library
+    from .render.sampler import load_library
     from .violinist import PERFORMERS, perform
 
     row: dict = {"file": None, "piece": job.piece.key, "ref": job.ref, "split": job.split, "take": job.take,
-           "performer": job.performer, "sound": job.sound, "source": job.piece.source}
+           "performer": job.performer, "sound": job.sound, "source": job.piece.source, "room": job.room}
+    settings = job.audio
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             piece = plan(read_piece(job.piece.source, job.ref), seed=job.seed)
             perf = interpret(piece, seed=job.seed)
-        audio = render(perf, job.sound, sr=F.SAMPLE_RATE)
+        library = None
+        if job.sound.startswith(SAMPLER_PREFIX):
+            library = load_library(str(settings.notes_dir), settings.sampler_held_out)
+        render_info: dict = {}
+        audio = render(perf, job.sound, sr=F.SAMPLE_RATE, library=library, info=render_info)
         rng = np.random.default_rng(job.seed)
-        audio, aug = augment(audio, F.SAMPLE_RATE, rng, return_params=True)
+        rooms = None
+        if job.room:
+            rooms = [load_room_library(str(settings.rooms_dir), settings.room_held_out).load(job.room,
+                                                                                             F.SAMPLE_RATE)]
+        audio, aug = augment(audio, F.SAMPLE_RATE, rng, mic=settings.mic, codec=settings.codec_probability,
+                             rooms=rooms, return_params=True)
         cfg = F.FeatureConfig(fps=job.fps)
         mel = F.logmel(audio, cfg)
         T = len(mel)
         labels = L.check_labels(frame_labels(perf, T, job.fps))
         motion = perform(perf, PERFORMERS[job.performer], n_frames=T, fps=job.fps, seed=job.seed)
-    except (PieceError, RenderError, F.FeatureError, L.LabelError) as e:
+    except (PieceError, RenderError, AugmentError, F.FeatureError, L.LabelError) as e:
         row.update(status="skipped", reason=f"{type(e).__name__}: {e}")
         return row
     for arr, what in ((audio, "audio"), (motion.joints, "joints"), (mel, "mel")):
@@ -247,7 +356,11 @@ def build_one(job: Job) -> dict:
                 performer=np.str_(job.performer), source=np.str_(job.piece.source), name=np.str_(perf.name),
                 piece=np.str_(job.piece.key), split=np.str_(job.split), sound=np.str_(job.sound),
                 take=np.int64(job.take), seed=np.int64(job.seed), tempo_bpm=np.float64(perf.tempo_bpm),
-                augment=np.str_(json.dumps(aug, default=float)),
+                augment=np.str_(json.dumps(aug, default=float)), room=np.str_(job.room),
+                sampler_files=np.array(render_info.get("files", []), dtype=np.str_),
+                note_samples=np.array(render_info.get("note_files", [""] * len(perf.notes)), dtype=np.str_),
+                render_info=np.str_(json.dumps({k: v for k, v in render_info.items()
+                                                if k in ("articulations", "max_shift_st")})),
                 repairs=np.str_(json.dumps(piece.meta.get("repairs", []))),
             )
         os.replace(tmp, final)
@@ -255,6 +368,8 @@ def build_one(job: Job) -> dict:
         tmp.unlink(missing_ok=True)
     row.update(status="ok", file=str(final), seconds=len(audio) / F.SAMPLE_RATE, frames=T,
                repairs=len(piece.meta.get("repairs", [])), warnings=[str(w.message) for w in caught][:5],
+               sampler_files=render_info.get("files", []),
+               codec=f"{aug['codec']['codec']}@{aug['codec']['bitrate_kbps']}" if aug.get("codec") else "",
                **motion_sanity(motion.joints, job.fps))
     return row
 
@@ -314,6 +429,83 @@ def summarise(rows: list[dict], pieces: list[PieceRef], elapsed: float) -> dict:
     }
 
 
+def audio_summary(rows: list[dict], settings: AudioSettings, args: argparse.Namespace) -> dict:
+    """What the takes sounded like beyond the renderer: real notes and rooms held out and used, codecs."""
+    from .render import SAMPLER_PREFIX
+
+    ok = [r for r in rows if r["status"] == "ok"]
+    rooms_by_split = {sp: dict(Counter(r["room"] or "synthetic" for r in ok if r["split"] == sp))
+                      for sp in SPLITS}
+    out: dict = {
+        "real": settings.real or None,
+        "sampler": None,
+        "rooms": {"kind": settings.rooms, "by_split": rooms_by_split},
+        "mic": settings.mic,
+        "codec": {"probability": settings.codec_probability,
+                  "takes": dict(Counter(r.get("codec") or "none" for r in ok))},
+    }
+    if settings.real and (settings.notes_dir / "notes.csv").is_file():
+        sampler_takes = [r for r in ok if r["sound"].startswith(SAMPLER_PREFIX)]
+        out["sampler"] = {
+            "notes": str(settings.notes_dir), "holdout": args.sampler_holdout,
+            "held_out": list(settings.sampler_held_out), "takes": len(sampler_takes),
+            "files_played": sorted({f for r in sampler_takes for f in r.get("sampler_files", [])}),
+        }
+    if settings.rooms == "real":
+        from .render.augment import load_room_library
+
+        lib = load_room_library(str(settings.rooms_dir), settings.room_held_out)
+        out["rooms"].update(folder=str(settings.rooms_dir), holdout=args.room_holdout,
+                            held_out=list(lib.held_out), train=list(lib.train))
+    return out
+
+
+def resolve_audio(a: argparse.Namespace) -> AudioSettings:
+    """The audio settings of the command line, checked before any work (:class:`BuildError` otherwise)."""
+    from .render import RenderError
+    from .render.augment import CODEC_PROBABILITY, AugmentError, RoomLibrary, ffmpeg_path
+    from .render.sampler import resolve_sampler_holdout
+
+    real = a.real
+    if real is not None and not real.is_dir():
+        raise BuildError(f"--real {real}: not a directory (expected the folder holding {REAL_NOTES}/ and "
+                         f"{REAL_ROOMS}/, e.g. DATA/real)")
+    held_notes: tuple[str, ...] = ()
+    if real is not None and (real / REAL_NOTES / "notes.csv").is_file():
+        try:
+            held_notes = resolve_sampler_holdout(real / REAL_NOTES, a.sampler_holdout)
+        except RenderError as e:
+            raise BuildError(f"--sampler-holdout {a.sampler_holdout}: {e}") from e
+    has_rooms = real is not None and (real / REAL_ROOMS).is_dir()
+    rooms = {"auto": "real" if has_rooms else "synthetic"}.get(a.rooms, a.rooms)
+    held_rooms: tuple[str, ...] = ()
+    if rooms == "real":
+        if not has_rooms:
+            where = "no --real was given" if real is None else f"{real / REAL_ROOMS} is not a folder"
+            raise BuildError(f"--rooms real needs the real impulse responses ({where}): pass --real DIR "
+                             f"(the folder holding {REAL_ROOMS}/, e.g. DATA/real)")
+        try:
+            held_rooms = RoomLibrary(real / REAL_ROOMS, holdout=a.room_holdout).held_out
+        except AugmentError as e:
+            raise BuildError(f"--room-holdout {a.room_holdout}: {e}") from e
+    codec = a.codec_probability
+    if codec is None:
+        try:
+            ffmpeg_path()
+            codec = CODEC_PROBABILITY
+        except AugmentError:
+            print("dataset.build: ffmpeg not found: no lossy-codec round trips (install ffmpeg for them)",
+                  file=sys.stderr)
+            codec = 0.0
+    elif codec > 0:
+        try:
+            ffmpeg_path()
+        except AugmentError as e:
+            raise BuildError(f"--codec-probability {codec}: {e}") from e
+    return AudioSettings(str(real) if real is not None else "", held_notes, rooms, held_rooms, a.mic,
+                         float(codec))
+
+
 def print_summary(s: dict, out: Path) -> None:
     print(f"\nbuilt {s['performances']} performances of {s['pieces']} pieces {s['pieces_by_source']}: "
           f"{s['minutes']:.1f} min of audio in {s['elapsed_s']:.0f} s")
@@ -321,6 +513,15 @@ def print_summary(s: dict, out: Path) -> None:
         print(f"  {split:<10} {d['pieces']:>4} pieces {d['performances']:>5} takes {d['minutes']:>8.1f} min")
     print(f"  performers {s['performers']}")
     print(f"  sounds     {s['sounds']}")
+    au = s.get("audio")
+    if au:
+        if au["sampler"]:
+            sa = au["sampler"]
+            print(f"  sampler    {sa['takes']} takes, {len(sa['files_played'])} real notes played, "
+                  f"{len(sa['held_out'])} held out ({sa['holdout']})")
+        rooms = au["rooms"]
+        held = f", {len(rooms['held_out'])} held out ({rooms['holdout']})" if rooms["kind"] == "real" else ""
+        print(f"  rooms      {rooms['kind']}{held}; codec {au['codec']['takes']}")
     print(f"  motion: max bone-length deviation {s['max_bone_dev_mm']} mm, "
           f"max joint speed {s['max_joint_speed_mps']} m/s; rows repaired {s['repaired_rows']}")
     print(f"  skipped {s['skipped']}" + ("" if not s["skipped"] else ":"))
@@ -339,7 +540,27 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--fps", type=int, default=F.FPS, choices=F.SUPPORTED_FPS)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--renderer", default="fluidsynth", choices=("fluidsynth", "builtin", "mixed"))
+    ap.add_argument("--renderer", default="fluidsynth", choices=("fluidsynth", "builtin", "sampler", "mixed"),
+                    help="mixed: the sampler (with --real), the soundfonts and the built-in synth")
+    ap.add_argument("--real", type=Path, default=None, metavar="DIR",
+                    help=f"folder of the real recordings ({REAL_NOTES}/ with notes.csv, {REAL_ROOMS}/), e.g. "
+                         "DATA/real: the sampler and the real rooms need it (default: none)")
+    ap.add_argument("--sampler-holdout", default="every-3", metavar="SPEC",
+                    help="real notes the sampler never plays: every-N per string (default every-3: every "
+                         "third note), SEED/FRACTION, none, or file names (a,b,… or @LIST)")
+    ap.add_argument("--sampler-share", type=float, default=SAMPLER_SHARE, metavar="P",
+                    help=f"share of --renderer mixed takes played by the sampler (default {SAMPLER_SHARE})")
+    ap.add_argument("--rooms", default="auto", choices=("auto", "real", "synthetic"),
+                    help="room of every take: real impulse responses from --real, synthetic ones, or auto "
+                         "(real when --real has them)")
+    ap.add_argument("--room-holdout", default="every-5", metavar="SPEC",
+                    help="real rooms never used in train/validation takes (default every-5 of the rooms by "
+                         "name); same forms as --sampler-holdout")
+    ap.add_argument("--codec-probability", type=float, default=None, metavar="P",
+                    help="share of takes through an mp3/opus round trip, needs ffmpeg (default 0.3 when "
+                         "ffmpeg is installed, else 0)")
+    ap.add_argument("--mic", action=argparse.BooleanOptionalAction, default=True,
+                    help="a random microphone colour on every take (default on)")
     ap.add_argument("--pieces", type=int, default=None, metavar="K", help="only the first K pieces")
     ap.add_argument("--takes", type=int, default=1, help="renditions per piece and annotator (default 1)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
@@ -351,6 +572,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         ap.error("--pieces must be at least 1")
     if a.takes < 1:
         ap.error("--takes must be at least 1")
+    if not 0.0 <= a.sampler_share <= 1.0:
+        ap.error("--sampler-share must be in 0..1")
+    if a.codec_probability is not None and not 0.0 <= a.codec_probability <= 1.0:
+        ap.error("--codec-probability must be in 0..1")
     return a
 
 
@@ -360,13 +585,21 @@ def main(argv=None) -> int:
     try:
         from .violinist import PERFORMERS
 
-        sounds = sound_pool(a.renderer)
+        settings = resolve_audio(a)
+        sounds = sound_pool(a.renderer, settings.notes_dir if settings.real else None)
         pieces = list_pieces(a.ytvf, a.tnua, a.music21, a.seed)
         if a.pieces is not None:
             pieces = pieces[: a.pieces]
         splits = assign_splits(pieces, a.seed)
+        rooms = None
+        if settings.rooms == "real":
+            from .render.augment import load_room_library
+
+            lib = load_room_library(str(settings.rooms_dir), settings.room_held_out)
+            rooms = (lib.train, lib.held_out)
         jobs = make_jobs(pieces, splits, sorted(PERFORMERS), sounds, takes=a.takes, seed=a.seed,
-                         fps=a.fps, out=a.out)
+                         fps=a.fps, out=a.out, weights=sound_weights(sounds, a.sampler_share), rooms=rooms,
+                         audio=settings)
     except BuildError as e:
         print(f"dataset.build: error: {e}", file=sys.stderr)
         return 2
@@ -383,11 +616,12 @@ def main(argv=None) -> int:
         print("dataset.build: interrupted; files written so far are complete", file=sys.stderr)
         return 130
     summary = summarise(rows, pieces, time.perf_counter() - t0)
+    summary["audio"] = audio_summary(rows, settings, a)
     summary["settings"] = {k: str(v) for k, v in vars(a).items()}
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2))
     with open(a.out / "manifest.csv", "w", newline="") as f:
-        cols = ["file", "split", "piece", "ref", "take", "performer", "sound", "source", "status", "seconds",
-                "reason"]
+        cols = ["file", "split", "piece", "ref", "take", "performer", "sound", "room", "codec", "source",
+                "status", "seconds", "reason"]
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()
         w.writerows(sorted(rows, key=lambda r: (r["split"], r["piece"], r["ref"], r["take"])))

@@ -1,14 +1,18 @@
 """Rendering a :class:`~offline_train.dataset.score.Performance` to violin audio.
 
-Two renderers, chosen by the sound name's prefix:
+Three renderers, chosen by the sound name's prefix:
 
 * ``"builtin:…"`` — :mod:`offline_train.dataset.render.builtin`, an additive bowed-string
   synth in numpy/scipy that needs no system library;
 * ``"fluid:…"`` — :mod:`offline_train.dataset.render.fluidsynth`, sampled violins from
-  the Debian soundfonts through FluidSynth (``libfluidsynth3`` + ``pyfluidsynth``).
+  the Debian soundfonts through FluidSynth (``libfluidsynth3`` + ``pyfluidsynth``);
+* ``"sampler:…"`` — :mod:`offline_train.dataset.render.sampler`, real violin notes
+  recorded string by string (the Iowa MIS set under ``DATA/real/iowa_violin``): a note
+  on the D string is played from D-string recordings. It needs that folder
+  (``library=``); without it the sampler is unavailable.
 
-Both return float32 mono ``(N,)`` at ``sr`` (default 24 000 Hz) with
-``N = round(perf.duration * sr)``, peak-normalised to :data:`PEAK_DBFS`, and both
+All return float32 mono ``(N,)`` at ``sr`` (default 24 000 Hz) with
+``N = round(perf.duration * sr)``, peak-normalised to :data:`PEAK_DBFS`, and all
 follow the same reading of the performance, defined here once:
 
 * :func:`strokes` groups the notes into *strokes*: the notes one voice plays in
@@ -20,13 +24,16 @@ follow the same reading of the performance, defined here once:
 * :func:`dynamics_db` gives its level in dB (velocity, swells on long notes, the
   bow slowing before a bow change).
 
-Audio augmentation (room, noise, EQ, gain) is :mod:`offline_train.dataset.render.augment`.
+Audio augmentation (real or synthetic room, microphone, noise, EQ, gain, lossy codec) is
+:mod:`offline_train.dataset.render.augment`; held-out subsets of the real recordings,
+:mod:`offline_train.dataset.render.holdout`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -329,16 +336,30 @@ def normalise_peak(audio: np.ndarray, peak_dbfs: float = PEAK_DBFS) -> np.ndarra
 from offline_train.dataset.render.builtin import BUILTIN_SOUNDS, render_builtin  # noqa: E402
 from offline_train.dataset.render.fluidsynth import FLUID_SOUNDS, render_fluidsynth  # noqa: E402
 from offline_train.dataset.render.fluidsynth import available_sounds as available_fluid_sounds  # noqa: E402
+from offline_train.dataset.render.sampler import (  # noqa: E402
+    NOTES_CSV,
+    SAMPLER_SOUNDS,
+    SampleLibrary,
+    render_sampler,
+)
 
 BUILTIN_PREFIX = "builtin:"
 FLUID_PREFIX = "fluid:"
+SAMPLER_PREFIX = "sampler:"
+RENDERERS = ("builtin", "fluidsynth", "sampler")
 
 
-def render(perf: Performance, sound: str, *, sr: int = SAMPLE_RATE) -> np.ndarray:
+def render(
+    perf: Performance, sound: str, *, sr: int = SAMPLE_RATE,
+    library: SampleLibrary | Path | str | None = None, info: dict | None = None,
+) -> np.ndarray:
     """Render ``perf`` with the named sound: float32 mono (N,), ``N = round(perf.duration * sr)``.
 
-    ``sound``: a key of :data:`BUILTIN_SOUNDS` (``"builtin:…"``) or of
-    :data:`FLUID_SOUNDS` (``"fluid:…"``). Peak at :data:`PEAK_DBFS`; never clipped.
+    ``sound``: a key of :data:`BUILTIN_SOUNDS` (``"builtin:…"``), :data:`FLUID_SOUNDS`
+    (``"fluid:…"``) or :data:`SAMPLER_SOUNDS` (``"sampler:…"``, which needs ``library``: a
+    :class:`~offline_train.dataset.render.sampler.SampleLibrary` or its folder; ``info``
+    receives the samples used, see :func:`~offline_train.dataset.render.sampler.render_sampler`).
+    Peak at :data:`PEAK_DBFS`; never clipped.
     """
     if not isinstance(sound, str):
         raise RenderError(f"sound must be a name such as 'builtin:warm', got {sound!r}")
@@ -346,26 +367,45 @@ def render(perf: Performance, sound: str, *, sr: int = SAMPLE_RATE) -> np.ndarra
         return render_builtin(perf, sound, sr=sr)
     if sound.startswith(FLUID_PREFIX):
         return render_fluidsynth(perf, sound, sr=sr)
+    if sound.startswith(SAMPLER_PREFIX):
+        return render_sampler(perf, sound, sr=sr, library=library, info=info)
     raise RenderError(
-        f"unknown sound {sound!r}: expected a name starting with {BUILTIN_PREFIX!r} or {FLUID_PREFIX!r}, "
-        f"one of {sorted(BUILTIN_SOUNDS) + sorted(FLUID_SOUNDS)}"
+        f"unknown sound {sound!r}: expected a name starting with {BUILTIN_PREFIX!r}, {FLUID_PREFIX!r} or "
+        f"{SAMPLER_PREFIX!r}, one of {sorted(BUILTIN_SOUNDS) + sorted(FLUID_SOUNDS) + sorted(SAMPLER_SOUNDS)}"
     )
 
 
-def available_sounds(renderer: str | None = None) -> list[str]:
-    """Sound names usable on this machine: ``"builtin"``, ``"fluidsynth"`` or None for both."""
-    if renderer not in (None, "builtin", "fluidsynth"):
-        raise RenderError(f"renderer must be 'builtin', 'fluidsynth' or None, got {renderer!r}")
+def available_sounds(renderer: str | None = None, *, real_notes: Path | str | None = None) -> list[str]:
+    """Sound names usable on this machine: ``"builtin"``, ``"fluidsynth"``, ``"sampler"`` or None for all.
+
+    The sampler's sounds need ``real_notes`` (the folder holding the real notes'
+    ``notes.csv``): asked for by name without it, :class:`RenderError` says so; with
+    ``renderer=None`` they are simply left out.
+    """
+    if renderer not in (None, *RENDERERS):
+        names = ", ".join(map(repr, RENDERERS))
+        raise RenderError(f"renderer must be one of {names} or None, got {renderer!r}")
     out: list[str] = []
     if renderer in (None, "builtin"):
         out += list(BUILTIN_SOUNDS)
     if renderer in (None, "fluidsynth"):
         out += available_fluid_sounds()
+    if renderer in (None, "sampler"):
+        if real_notes is not None and (Path(real_notes) / NOTES_CSV).is_file():
+            out += list(SAMPLER_SOUNDS)
+        elif renderer == "sampler":
+            where = "no folder was given" if real_notes is None else \
+                f"{Path(real_notes) / NOTES_CSV} not found"
+            raise RenderError(
+                f"the sampler plays real violin notes and needs their folder ({where}): pass the folder "
+                f"holding {NOTES_CSV} and its audio (DATA/real/iowa_violin; the build: --real DATA/real)"
+            )
     return out
 
 
 __all__ = [
-    "BUILTIN_SOUNDS", "FLUID_SOUNDS", "PEAK_DBFS", "RenderError", "Stroke", "available_sounds",
+    "BUILTIN_SOUNDS", "FLUID_SOUNDS", "PEAK_DBFS", "RENDERERS", "SAMPLER_SOUNDS", "RenderError",
+    "SampleLibrary", "Stroke", "available_sounds",
     "check_performance", "dynamics_db", "midi_to_hz", "nominal_track", "normalise_peak", "note_spans",
     "render", "stepped", "strokes", "velocity_db", "vibrato_track",
 ]
