@@ -10,11 +10,21 @@ newest mel frame, so the joints of a step describe frame ``t - k`` too.
 Normalisation (per-bin mel mean/std) is inside the graph: the engine feeds
 raw log-mel from :mod:`models.features`.
 
-Contract of the exported file: input ``mel`` float32 [1, n, 128] and
-``in_state_*``; outputs ``bow``, ``string``, ``finger``, ``position``
-(posteriors [1, n, C]), ``joints`` [1, n, 75, 3] (metres, native frame) and
-``out_state_X`` for every ``in_state_X``. With look-ahead k, the outputs of a
-call describe the frames ``k`` frames before the newest input frames.
+Contract of the exported file: inputs ``mel`` float32 [1, n, 128], ``fingering``
+float32 [1, n, 24] and ``in_state_*``; outputs ``bow``, ``string``, ``finger``,
+``position`` (posteriors [1, n, C]), ``joints`` [1, n, 75, 3] (metres, native
+frame) and ``out_state_X`` for every ``in_state_X``. With look-ahead k, the
+outputs of a call describe the frames ``k`` frames before the newest input
+frames, and so do the rows of ``fingering``.
+
+``fingering`` is what the motion network plays: string, finger and position
+side by side (:data:`models.modelfile.FINGERING_HEADS`, 5 + 6 + 13), one-hot or soft, for the
+frames the outputs describe. The engine decodes it from the heard pitch and the
+network's own posteriors (:mod:`realtime.fingering`, DESIGN.md §8b), so the
+left hand goes where the note is; the bow's posteriors go to the motion
+network as they come out of the bowing/fingering network. Fed the network's
+own string/finger/position posteriors, the step graph is the offline causal
+model exactly (:meth:`StreamingStack.offline`).
 """
 
 from __future__ import annotations
@@ -29,10 +39,11 @@ from torch import nn
 from . import labels as L
 from . import skeleton as S
 from .features import FeatureConfig
-from .modelfile import FORMAT_VERSION, label_layout
+from .modelfile import FINGERING_DIM, FINGERING_HEADS, FORMAT_VERSION, fingering_layout, label_layout
 from .networks import CRNN, BowingFingeringNet, MotionNet, NetConfig
 
 OPSET = 17
+assert FINGERING_HEADS == L.HEADS[1:] and FINGERING_DIM == L.ONEHOT_DIM - L.N_CLASSES["bow"]
 
 
 class StreamingStack(nn.Module):
@@ -128,7 +139,7 @@ class StreamingStack(nn.Module):
         new[f"bf{ti}_h"], new[f"bf{ti}_c"] = hh, cc
         return y  # (1, n, H)
 
-    def forward(self, mel: torch.Tensor, *states: torch.Tensor):
+    def forward(self, mel: torch.Tensor, fingering: torch.Tensor, *states: torch.Tensor):
         st = {name: s for (name, _), s in zip(self.specs, states, strict=True)}
         new: dict[str, torch.Tensor] = {}
         x = (mel - self.mel_mean) / self.mel_std  # (1, n, M)
@@ -141,7 +152,8 @@ class StreamingStack(nn.Module):
                       for i, h in enumerate(L.HEADS)}
         post = {h: torch.softmax(logits[h], dim=-1) for h in L.HEADS}  # (1, n, C) each
         m = self.motion
-        emb = torch.cat([m.emb_onehot(torch.cat([post[h] for h in L.HEADS], -1)), m.emb_mel(x)], -1)
+        # the bow's posteriors and the fingering to play: the 27-dim layout of §4 (FINGERING_HEADS follow bow)
+        emb = torch.cat([m.emb_onehot(torch.cat([post["bow"], fingering], -1)), m.emb_mel(x)], -1)
         ys = []
         for name in m.branch_names:
             yb, (hh, cc) = m.lstms[name](emb, (st[f"motion_{name}_h"], st[f"motion_{name}_c"]))
@@ -183,6 +195,7 @@ def metadata(cfg: NetConfig, feat: FeatureConfig, mel_mean, mel_std, training_da
         "joint_names": json.dumps(list(S.NAMES)),
         "parents": json.dumps(S.PARENTS.tolist()),
         "label_layout": json.dumps(label_layout()),
+        "fingering_input": json.dumps(fingering_layout()),
         "net_config": json.dumps(cfg.to_dict()),
         "training_data": training_data,
         "weights": "float32",
@@ -197,16 +210,17 @@ def export_onnx(stack: StreamingStack, path: str, md: dict[str, str]) -> None:
 
     n = 3
     mel = torch.zeros(1, n, stack.cfg.n_mels)
+    fingering = torch.zeros(1, n, FINGERING_DIM)
     states = stack.initial_states()
-    in_names = ["mel"] + [f"in_state_{s}" for s, _ in stack.specs]
+    in_names = ["mel", "fingering"] + [f"in_state_{s}" for s, _ in stack.specs]
     out_names = list(L.HEADS) + ["joints"] + [f"out_state_{s}" for s, _ in stack.specs]
-    dyn = {"mel": {1: "n"}, "joints": {1: "n"}, **{h: {1: "n"} for h in L.HEADS}}
+    dyn = {"mel": {1: "n"}, "fingering": {1: "n"}, "joints": {1: "n"}, **{h: {1: "n"} for h in L.HEADS}}
     with warnings.catch_warnings():
         # tracing the LSTMs warns about batch sizes and shape checks; the graph is batch 1 with h/c inputs
         warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", message=".*batch_size other than 1.*")
-        torch.onnx.export(stack, (mel, *states), path, input_names=in_names, output_names=out_names,
-                          dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
+        torch.onnx.export(stack, (mel, fingering, *states), path, input_names=in_names,
+                          output_names=out_names, dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
                           training=torch.onnx.TrainingMode.EVAL)
     stack.eval()
     model = onnx.load(path)

@@ -12,13 +12,19 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import numpy as np
+
 from . import labels as L
 from . import skeleton as S
 from .features import FeatureConfig
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: the ``fingering`` input (the motion network plays the decoded fingering)
 REQUIRED_KEYS = ("format_version", "sample_rate", "fps", "n_fft", "mel", "lookahead_frames", "normalisation",
-                 "skeleton_id", "label_layout")
+                 "skeleton_id", "label_layout", "fingering_input")
+# the step graph's ``fingering`` input: these heads' classes side by side (string 5, finger 6, position 13)
+FINGERING_HEADS = ("string", "finger", "position")
+FINGERING_DIM = sum(L.N_CLASSES[h] for h in FINGERING_HEADS)  # 24
+UPGRADE_HINT = "upgrade it with `python -m offline_train.training.export --upgrade FILE --out NEW.onnx`"
 
 
 class ModelFileError(ValueError):
@@ -55,8 +61,21 @@ def label_layout() -> dict:
     return {"heads": list(L.HEADS), "classes": {h: list(c) for h, c in L.CLASSES.items()}}
 
 
+def fingering_layout() -> dict:
+    return {"name": "fingering", "heads": list(FINGERING_HEADS), "dims": FINGERING_DIM}
+
+
+def fingering_of(posteriors) -> np.ndarray:
+    """Posteriors or one-hots per head (..., C), by head name → the step graph's ``fingering`` (..., 24)."""
+    return np.concatenate([np.asarray(posteriors[h], dtype=np.float32) for h in FINGERING_HEADS], -1)
+
+
 def parse_metadata(props: dict[str, str], what: str = "model file") -> ModelInfo:
     """``metadata_props`` (a dict) → :class:`ModelInfo`; :class:`ModelFileError` names any problem."""
+    if props.get("format_version") == "1":
+        raise ModelFileError(f"{what}: model format version '1' has no 'fingering_input' (the step graph's "
+                             "input for the fingering the engine decodes from the heard pitch, DESIGN.md §7, "
+                             f"§8b); this engine reads version {FORMAT_VERSION!r}: {UPGRADE_HINT}")
     missing = [k for k in REQUIRED_KEYS if k not in props]
     if missing:
         raise ModelFileError(f"{what}: metadata lacks {missing}; expected a streaming model exported by "
@@ -95,6 +114,12 @@ def check_compatible(info: ModelInfo, features: FeatureConfig | None = None,
         raise ModelFileError(f"{what}: feature settings differ from the engine's (model, engine): {diff}")
     if info.skeleton_id != S.SKELETON_ID:
         raise ModelFileError(f"{what}: skeleton {info.skeleton_id!r}, the engine sends {S.SKELETON_ID!r}")
+    try:
+        fing = json.loads(info.raw["fingering_input"])
+    except (ValueError, KeyError) as e:
+        raise ModelFileError(f"{what}: malformed 'fingering_input' metadata ({e})") from e
+    if fing != fingering_layout():
+        raise ModelFileError(f"{what}: fingering input {fing} differs from the engine's {fingering_layout()}")
     layout = label_layout()
     classes = {h: list(c) for h, c in info.classes.items()}
     if list(info.heads) != layout["heads"] or classes != layout["classes"]:

@@ -55,6 +55,7 @@ from models import labels as L
 
 from . import events as EV
 from . import onsets as ON
+from .fingering import fingering_row
 from .stats import Histogram
 
 DEMO = Path(__file__).resolve().parent / "demo"
@@ -141,9 +142,10 @@ def step_cost(model: Path, frames: int = 3000, threads: int = 1, stepper=None) -
     mel = logmel(model_rate_audio(DEMO_AUDIO).astype(np.float64), st.info.features)
     mel = np.concatenate([mel] * (frames // len(mel) + 1))[:frames]
     h = Histogram()
+    none = fingering_row(L.NONE["string"], L.NONE["position"], L.NONE["finger"])[None]
     for i in range(frames):
         t0 = time.perf_counter()
-        st.step(mel[i : i + 1])
+        st.step(mel[i : i + 1], none)
         h.add(1000 * (time.perf_counter() - t0))
     return h.summary()
 

@@ -3,12 +3,15 @@
 One :class:`Engine` serves live input, paced replay and unpaced inference
 alike — only the chunk iterator differs (:mod:`realtime.sources`). Per chunk:
 streaming log-mel (:class:`models.features.StreamingLogMel`, the training
-features exactly), one :meth:`realtime.stepper.Stepper.step` for all frames
-the chunk completed, then per frame: One Euro smoothing, scaling to the
-avatar's height, note onsets (:mod:`realtime.onsets`, spectral flux on the
-same log-mel), the held bow and string that their change events follow
-(:mod:`realtime.events`), the frame's sinks (OSC outputs, the npz
-recorder, the viewer) and the latency books (DESIGN.md §10):
+features exactly) and the heard pitch (:mod:`realtime.pitch`, on the same
+samples), then per frame: the fingering that plays the heard note
+(:mod:`realtime.fingering`, from the pitch and the network's posteriors of the
+frame before), one :meth:`realtime.stepper.Stepper.step` (the motion network
+plays that fingering), One Euro smoothing, scaling to the avatar's height,
+note onsets (:mod:`realtime.onsets`, spectral flux on the same log-mel), the
+held bow and string that their change events follow (:mod:`realtime.events`),
+the frame's sinks (OSC outputs, the npz recorder, the viewer) and the latency
+books (DESIGN.md §10):
 
 - *latency*: from the chunk's hand-over (``Chunk.t_handover``: the audio
   callback's time, or when the replayer released it) to the frame's send;
@@ -40,13 +43,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models import labels as L
 from models.features import StreamingLogMel, all_finite, check_mono
 
 from .events import HeldState, HoldConfig
+from .fingering import DecoderConfig, FingeringDecoder, fingering_row
 from .onsets import OnsetConfig, OnsetDetector
+from .pitch import PitchStream
 from .smoothing import OneEuro
 from .stats import Histogram, Window
-from .stepper import Stepper, head_views
+from .stepper import HEAD_WIDTH, Stepper, head_views
 
 STATUS_PERIOD_S = 1.0
 MAX_LAG_S = 0.25  # s, the default age after which a chunk is skipped (the engine answers the newest audio)
@@ -89,6 +95,8 @@ class Frame:
     onset: bool
     t_handover: float  # perf_counter of the hand-over of its last sample
     held: list[int] | None = None  # (4,) the held codes the bow/string events follow (-1: none yet)
+    pitch_hz: float = 0.0  # the heard f0 (0: unvoiced)
+    pitch_confidence: float = 0.0  # the pitch tracker's voicing confidence
 
     @property
     def posteriors(self) -> dict[str, np.ndarray]:
@@ -137,7 +145,10 @@ class Engine:
     after a heard onset (default :class:`realtime.events.HoldConfig`).
     ``max_lag_s``: how stale a chunk may be before it is skipped, unless the
     backlog can be answered within a few frames (see the module docstring;
-    None: never skip, for unpaced inference).
+    None: never skip, for unpaced inference). ``pitch``: the pitch tracker
+    (default :class:`realtime.pitch.PitchStream` at its default look-ahead);
+    ``decoder``: the fingering decoder's settings (default
+    :class:`realtime.fingering.DecoderConfig`).
     ``on_status``: called about once a second with this engine (the CLI's
     status line and the OSC status message).
     """
@@ -145,7 +156,8 @@ class Engine:
     def __init__(self, stepper: Stepper, sinks: Iterable[Sink] = (), *, rate: float | None = None,
                  height_m: float | None = None, smoother: OneEuro | None = None,
                  onsets: OnsetConfig | None = None, event_hold: HoldConfig | None = None,
-                 max_lag_s: float | None = MAX_LAG_S,
+                 max_lag_s: float | None = MAX_LAG_S, pitch: PitchStream | None = None,
+                 decoder: DecoderConfig | None = None,
                  on_status: Callable[[Engine], None] | None = None) -> None:
         self.stepper = stepper
         self.fps = stepper.fps
@@ -164,13 +176,21 @@ class Engine:
         self.stop_event = threading.Event()
         self.onsets = OnsetDetector(self.fps, onsets)
         self.held = HeldState(*(event_hold or HoldConfig()).frames(self.fps))
+        self.pitch = pitch or PitchStream(stepper.info.features)
+        if self.pitch.hop != self.hop or self.pitch.sample_rate != self.sr:
+            raise ValueError(f"pitch tracker frames ({self.pitch.sample_rate} Hz, hop {self.pitch.hop}) "
+                             f"differ from the model's ({self.sr} Hz, hop {self.hop})")
+        self.decoder = FingeringDecoder(self.fps, decoder)
+        self._fingering = np.zeros((1, 24), np.float32)
         self.warm_up()
         self.reset()
 
     def warm_up(self) -> None:
         """Build the mel filterbank and run the model once, so the first real frame is not late."""
         self.features.push(np.zeros(self.stepper.info.features.n_fft, np.float32))
-        self.stepper.step(np.full((1, self.stepper.info.features.n_mels), SILENCE_LOG, np.float32))
+        self.pitch.warm_up()
+        self.stepper.step(np.full((1, self.stepper.info.features.n_mels), SILENCE_LOG, np.float32),
+                          fingering_row(L.NONE["string"], L.NONE["position"], L.NONE["finger"])[None])
 
     def reset(self) -> None:
         """A new stream: states, features, smoothing and frame numbering start again."""
@@ -181,7 +201,16 @@ class Engine:
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
         self.onsets.reset()
         self.held.reset()
+        self.pitch.reset()
+        self.decoder.reset()
         self._onset_ring = [False] * (self.stepper.lookahead + 1)  # the last k + 1 input frames' decisions
+        self._pitch_ring = [(0.0, 0.0)] * (self.stepper.lookahead + 1)  # … and their heard pitches
+        self._mel_wait: list[np.ndarray] = []  # mel frames whose pitch (look-ahead) has not come yet
+        self._pitch_wait: list[tuple[float, float]] = []  # pitches whose mel frame has not come yet
+        self._frames_in = 0  # input frames answered in this stream
+        self._prev_heads = np.full((len(L.HEADS), HEAD_WIDTH), -1.0, np.float32)  # the frame before's
+        for j, h in enumerate(L.HEADS):
+            self._prev_heads[j, : L.N_CLASSES[h]] = np.eye(L.N_CLASSES[h])[L.NONE[h]]
         self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
         self._last_sent_slot = -1
@@ -223,10 +252,9 @@ class Engine:
                 if not all_finite(samples):  # sources clean samples; this guards against any that do not
                     samples = np.where(np.isfinite(samples), samples, np.float32(0.0))
                 frames_before = st.frames
-                frames = self.features.push_finite(samples)
-                if len(frames):
-                    tail = self.features.pending_samples
-                    self._answer(frames, chunk, t_took, tail)
+                self._queue(self.features.push_finite(samples), self.pitch.push(samples))
+                if self._ready():
+                    self._answer(chunk, t_took, self.features.pending_samples)
                 if stale:
                     st.caught_up += st.frames - frames_before
                 self._load.add((time.perf_counter() - t_took) * self.sr / len(samples))
@@ -236,11 +264,22 @@ class Engine:
         self._maybe_status()
 
     def flush(self) -> None:
+        """The end of a finite stream: the frames still waiting for the pitch tracker's look-ahead and the
+        model's are answered (silence after the end)."""
         k = self.stepper.lookahead
+        self._queue(np.zeros((0, self.stepper.info.features.n_mels), np.float32), self.pitch.flush())
         if k:
             sil = np.full((k, self.stepper.info.features.n_mels), SILENCE_LOG, np.float32)
-            now = time.perf_counter()
-            self._answer(sil, None, now, 0)
+            self._queue(sil, [(0.0, 0.0)] * k)
+        if self._ready():
+            self._answer(None, time.perf_counter(), 0)
+
+    def _queue(self, mel: np.ndarray, pitches: list[tuple[float, float]]) -> None:
+        self._mel_wait.extend(mel)
+        self._pitch_wait.extend(pitches)
+
+    def _ready(self) -> int:
+        return min(len(self._mel_wait), len(self._pitch_wait))
 
     def _can_catch_up(self, lag_s: float) -> bool:
         """Whether a backlog of ``lag_s`` seconds is answered within CATCH_UP_FRAMES frame periods at the
@@ -255,36 +294,55 @@ class Engine:
         self.onsets.gap()
 
     # ------------------------------------------------------------ per frame
-    def _answer(self, mel: np.ndarray, chunk, t_took: float, tail_samples: int) -> None:
-        out = self.stepper.step(mel)
-        codes, conf = out.codes(), out.confidence()
-        code_rows = codes.tolist()  # plain ints for the held state (a numpy scalar per head is slower)
-        k, hop, n = self.stepper.lookahead, self.hop, len(out)
-        first_in = self.stepper.frames_in - n  # feature frame index of this call's first input frame
+    def _answer(self, chunk, t_took: float, tail_samples: int) -> None:
+        """Answer the waiting frames that have both their mel frame and their pitch, one step each."""
+        n = self._ready()
+        mel, pitches = self._mel_wait[:n], self._pitch_wait[:n]
+        del self._mel_wait[:n], self._pitch_wait[:n]
+        waiting = len(self._mel_wait)  # mel frames after these (the pitch tracker's look-ahead)
+        k, hop = self.stepper.lookahead, self.hop
         if chunk is not None:
             end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
         stats, smoother, scale = self.stats, self.smoother, self.scale
-        detect, ring, hold = self.onsets.push, self._onset_ring, self.held.push
+        detect, ring, hold, pring = self.onsets.push, self._onset_ring, self.held.push, self._pitch_ring
+        decode, step, row, prev = self.decoder.push, self.stepper.step, self._fingering, self._prev_heads
+        none_s, none_p, none_f = L.NONE["string"], L.NONE["position"], L.NONE["finger"]
         for i in range(n):
-            f_in = first_in + i  # input frame of this output row
-            ring[f_in % (k + 1)] = detect(mel[i])
+            f_in = self._frames_in  # input frame of this step
+            self._frames_in += 1
+            slot = f_in % (k + 1)
+            ring[slot] = detect(mel[i])
+            pring[slot] = pitches[i]
+            f0, conf = pring[(f_in - k) % (k + 1)]  # the pitch of the frame the step describes: k frames ago
+            if f_in < k:
+                s_code, p_code, f_code = none_s, none_p, none_f
+            else:
+                s_code, p_code, f_code = decode(f0, conf, head_views(prev))
+            fingering_row(s_code, p_code, f_code, row[0])
+            out = step(mel[i][None], row)
+            heads = out.heads[0]
+            prev[...] = heads
             if f_in < k:
                 continue
             f = f_in - k + self.frame_offset  # the frame it describes, in stream numbering
             if chunk is not None:
                 # media time of the frame's last sample: the chunk's end minus what came after it
-                time_s = end_s - (tail_samples + (n - 1 - i + k) * hop) / self.sr
+                time_s = end_s - (tail_samples + (waiting + n - 1 - i + k) * hop) / self.sr
             else:  # flushed frames of a finished file
                 time_s, t_hand = (f + 1) / self.fps, t_took
-            joints = out.joints[i]
+            joints = out.joints[0]
             if smoother is not None:
                 joints = smoother(joints, time_s)
             if scale != 1.0:
                 joints = joints * scale
+            bow = int(np.argmax(heads[0, : L.N_CLASSES["bow"]]))
+            codes = np.array([bow, s_code, f_code, p_code], np.int8)
+            conf4 = heads[np.arange(len(L.HEADS)), codes]
+            code_rows = [int(c) for c in codes]
             heard = ring[(f_in - k) % (k + 1)]  # the onset decision of the frame it describes: k frames ago
             onset = heard or self._onset_pending
-            frame = Frame(f, time_s, joints, codes[i], conf[i], out.heads[i], onset, t_hand,
-                          hold(code_rows[i], heard))
+            frame = Frame(f, time_s, joints, codes, conf4, heads, onset, t_hand, hold(code_rows, heard),
+                          float(f0), float(conf))
             self.current = frame
             stats.frames += 1
             slot = int(math.floor(f * self.rate / self.fps + 1e-9))

@@ -18,6 +18,9 @@ Per frame, in this order (``frame`` = frame number, ``time`` = media time in s):
   of at most 1200 bytes each (4 bundles: 1148, 1184, 1200, 700 bytes). ``/syncviolin/playing`` is the
   last element of the last bundle (a bundle of its own only if it did not fit), so a receiver that
   handles bundles atomically sees a frame's joints and playing state together.
+- pitch, both profiles, a plain message after the frame's data (when the caller gives it):
+  ``/syncviolin/pitch i f f f`` — frame, time, the heard f0 in Hz (0 when unvoiced), the pitch
+  tracker's confidence 0…1 (:mod:`realtime.pitch`; 44 bytes).
 - events, both profiles, plain messages after the frame's data, only when the value changes (the engine's
   held value, :mod:`realtime.events`: a new bow direction or string once it has held a few frames):
   ``/syncviolin/event/bow i f s`` — frame, time, "up" | "down" (none when the bow stops);
@@ -58,6 +61,7 @@ ADDR_EVENT_BOW = "/syncviolin/event/bow"
 ADDR_EVENT_STRING = "/syncviolin/event/string"
 ADDR_EVENT_NOTE = "/syncviolin/event/note"
 ADDR_STATUS = "/syncviolin/status"
+ADDR_PITCH = "/syncviolin/pitch"
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 _BUNDLE_HEAD = b"#bundle\0"
@@ -250,6 +254,14 @@ def event_datagrams(prev_codes: Sequence[int] | None, codes: Sequence[int], fram
     return out
 
 
+_PITCH_HEAD = _pad(ADDR_PITCH.encode()) + _pad(b",ifff")
+
+
+def pitch_datagram(frame: int, time_s: float, f0_hz: float, confidence: float) -> bytes:
+    """``/syncviolin/pitch i f f f``: frame, media time, heard f0 in Hz (0: unvoiced), confidence."""
+    return _PITCH_HEAD + struct.pack(">ifff", int(frame), float(time_s), float(f0_hz), float(confidence))
+
+
 def note_datagram(frame: int, time_s: float) -> bytes:
     """``/syncviolin/event/note i f``: a note onset at ``frame``, media time ``time_s`` s."""
     return encode_message(ADDR_EVENT_NOTE, [int(frame), float(time_s)])
@@ -345,13 +357,16 @@ class OscOutput:
                     st["bytes"] += n
 
     def send_frame(self, frame: int, time_s: float, joints: np.ndarray, codes: np.ndarray,
-                   confidence: np.ndarray, onset: bool = False, held: list[int] | None = None) -> None:
+                   confidence: np.ndarray, onset: bool = False, held: list[int] | None = None,
+                   pitch: tuple[float, float] | None = None) -> None:
         """Send one frame: joints (75, 3) float metres in the native (zup) frame, codes (4,) int bow, string,
-        finger, position, confidence (4,) 0…1; then bow/string events where the codes changed — or, given
-        ``held`` (4 ints, the engine's held codes, :mod:`realtime.events`), where those changed — and the
-        note event when ``onset``."""
+        finger, position, confidence (4,) 0…1; given ``pitch`` (f0 Hz, confidence), ``/syncviolin/pitch``;
+        then bow/string events where the codes changed — or, given ``held`` (4 ints, the engine's held
+        codes, :mod:`realtime.events`), where those changed — and the note event when ``onset``."""
         c, p = _check_frame(joints, codes, confidence)
         datagrams = self.encoder.encode_checked(frame, time_s, joints, c, p)
+        if pitch is not None:
+            datagrams.append(pitch_datagram(frame, time_s, *pitch))
         e = c if held is None else held
         if e != self._prev_codes:
             datagrams += event_datagrams(self._prev_codes, e, frame, time_s)
@@ -394,4 +409,4 @@ class OscSink:
 
     def __call__(self, frame) -> None:
         self.out.send_frame(frame.index, frame.time_s, frame.joints, frame.codes, frame.confidence,
-                            frame.onset, frame.held)
+                            frame.onset, frame.held, (frame.pitch_hz, frame.pitch_confidence))

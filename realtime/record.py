@@ -4,7 +4,8 @@ Keys: ``fps``; ``time`` (T,) s of each frame's last sample (media time);
 ``frame`` (T,) frame numbers; ``joints`` (T, 75, 3) float32 m, native frame;
 ``bow``, ``string``, ``finger``, ``position`` (T,) int8 codes (DESIGN.md §4);
 ``post_<head>`` (T, C) float32 posteriors; ``onset`` (T,) bool; ``held`` (T, 4) int8 the held codes
-that the bow and string events follow (:mod:`realtime.events`; -1 before the first); ``joint_names``.
+that the bow and string events follow (:mod:`realtime.events`; -1 before the first); ``pitch_hz`` (T,)
+the heard f0 (0: unvoiced) and ``pitch_confidence`` (T,) (:mod:`realtime.pitch`); ``joint_names``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ class Recorder:
             "onset": np.array([f.onset for f in fr], bool),
             "held": np.array([f.held if f.held is not None else f.codes for f in fr],
                              np.int8).reshape(len(fr), len(L.HEADS)),
+            "pitch_hz": np.array([f.pitch_hz for f in fr], np.float32),
+            "pitch_confidence": np.array([f.pitch_confidence for f in fr], np.float32),
             "joint_names": np.array(S.NAMES),
         }
         codes = np.array([f.codes for f in fr], np.int8).reshape(len(fr), len(L.HEADS))

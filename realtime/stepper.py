@@ -8,9 +8,9 @@ feeds the new log-mel frames with the states of the previous call and keeps
 the new ones. :meth:`Stepper.reset` starts a new stream (zero states).
 
 A one-frame call (the live case) runs through onnxruntime's I/O binding:
-the mel frame, the outputs and two sets of state buffers are bound once, and
-each call reads one set and writes the other (then they swap), so a step
-allocates nothing and skips the per-call feed checks. Calls of several frames
+the mel frame, the fingering row, the outputs and two sets of state buffers
+are bound once, and each call reads one set and writes the other (then they
+swap), so a step allocates nothing and skips the per-call feed checks. Calls of several frames
 take the plain ``run`` path with the same states; the two give the same
 numbers.
 """
@@ -24,7 +24,7 @@ import numpy as np
 from models import labels as L
 from models import skeleton as S
 from models.features import FeatureConfig
-from models.modelfile import ModelFileError, ModelInfo, check_compatible, parse_metadata
+from models.modelfile import FINGERING_DIM, ModelFileError, ModelInfo, check_compatible, parse_metadata
 
 from .errors import EngineError
 
@@ -132,6 +132,7 @@ class Stepper:
         writes set ``1 - a``; the mel frame and the head/joint outputs are shared."""
         m = self.info.features.n_mels
         self._mel1 = np.zeros((1, 1, m), np.float32)
+        self._fing1 = np.zeros((1, 1, FINGERING_DIM), np.float32)
         self._sets = [{n: np.zeros(shape, np.float32) for n, shape in self._states.items()} for _ in range(2)]
         self._heads1 = np.full((1, len(L.HEADS), HEAD_WIDTH), -1.0, np.float32)  # heads written in place
         self._joints1 = np.zeros((1, S.N_JOINTS, 3), np.float32)
@@ -147,6 +148,7 @@ class Stepper:
         for a in range(2):
             io = self.session.io_binding()
             bind(io, "mel", self._mel1, False)
+            bind(io, "fingering", self._fing1, False)
             for n in self._states:
                 bind(io, n, self._sets[a][n], False)
                 bind(io, out_state(n), self._sets[1 - a][n], True)
@@ -175,13 +177,18 @@ class Stepper:
         if len(mel_shape) != 3 or mel_shape[2] != self.info.features.n_mels:
             raise EngineError(f"{self.path}: input mel has shape {mel_shape}, expected [1, n, "
                               f"{self.info.features.n_mels}]")
+        fing = ins.get("fingering")
+        if fing is None or len(fing.shape) != 3 or fing.shape[2] != FINGERING_DIM:
+            shape = None if fing is None else fing.shape
+            raise EngineError(f"{self.path}: input fingering has shape {shape}, "
+                              f"expected [1, n, {FINGERING_DIM}] (DESIGN.md §7)")
         self._states: dict[str, tuple[int, ...]] = {}
         for name, i in ins.items():
-            if name == "mel":
+            if name in ("mel", "fingering"):
                 continue
             if not name.startswith(IN_STATE) or out_state(name) not in outs:
-                raise EngineError(f"{self.path}: input {name!r} is neither 'mel' nor an in_state_X with a "
-                                  "matching out_state_X output")
+                raise EngineError(f"{self.path}: input {name!r} is neither 'mel', 'fingering' nor an "
+                                  "in_state_X with a matching out_state_X output")
             if not all(isinstance(d, int) for d in i.shape):
                 raise EngineError(f"{self.path}: state {name} has a dynamic shape {i.shape}; "
                                   "states must have fixed shapes")
@@ -207,14 +214,20 @@ class Stepper:
         """The states the next step reads, by input name (the stepper's own buffers: do not keep them)."""
         return self._sets[self._cur]
 
-    def step(self, mel: np.ndarray) -> StepOutput:
-        """Feed (n, n_mels) raw log-mel frames (n ≥ 1) → the n frames' outputs; the states move on."""
+    def step(self, mel: np.ndarray, fingering: np.ndarray) -> StepOutput:
+        """Feed (n, n_mels) raw log-mel frames (n ≥ 1) and the (n, 24) fingering the motion network plays
+        for the frames the outputs describe (:func:`models.modelfile.fingering_of`) → the n frames'
+        outputs; the states move on."""
         x = np.asarray(mel, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.info.features.n_mels or not len(x):
             raise ValueError(f"expected mel frames (n >= 1, {self.info.features.n_mels}), got {x.shape}")
+        g = np.asarray(fingering, dtype=np.float32)
+        if g.shape != (len(x), FINGERING_DIM):
+            raise ValueError(f"expected fingering rows ({len(x)}, {FINGERING_DIM}), got {g.shape}")
         cur, nxt = self._sets[self._cur], self._sets[1 - self._cur]
         if len(x) == 1:
             self._mel1[0] = x
+            self._fing1[0] = g
             try:
                 self.session.run_with_iobinding(self._bindings[self._cur])
             except Exception as e:  # a graph whose output sizes were not known at load
@@ -223,7 +236,7 @@ class Stepper:
                                   "and joints [1, n, 75, 3] (DESIGN.md §7)") from e
             result = StepOutput(None, self._joints1.copy(), self._heads1.copy())
         else:
-            res = self.session.run(self._out_names, {"mel": x[None], **cur})  # heads, joints, states
+            res = self.session.run(self._out_names, {"mel": x[None], "fingering": g[None], **cur})
             n_heads = len(L.HEADS)
             for arr, new in zip(nxt.values(), res[n_heads + 1:], strict=True):
                 arr[...] = new

@@ -15,6 +15,7 @@ from models.features import FeatureConfig, logmel
 from realtime.engine import Engine
 from realtime.errors import EngineError
 from realtime.events import HoldConfig, held
+from realtime.fingering import fingering_row
 from realtime.record import Recorder
 from realtime.stepper import StepOutput, Stepper
 
@@ -61,27 +62,38 @@ def _run(model, x, sizes, **kw):
     return eng, rec.arrays(eng.fps)
 
 
+NONE_ROW = fingering_row(L.NONE["string"], L.NONE["position"], L.NONE["finger"])
+
+
+def rows_of(codes: np.ndarray) -> np.ndarray:
+    """The fingering rows (n, 24) of (n, 4) codes (bow, string, finger, position)."""
+    return np.array([fingering_row(int(c[1]), int(c[3]), int(c[2])) for c in codes]).reshape(-1, 24)
+
+
 # ---------------------------------------------------------------- stepper
 def test_stepper_carries_state_across_calls(test_models):
     st = Stepper(test_models[0])
     mel = logmel(_audio(2.0).astype(np.float64))
-    whole = st.step(mel)
-    st.reset()
     rng = np.random.default_rng(1)
+    fing = rows_of(np.stack([np.zeros(len(mel)), rng.integers(0, 5, len(mel)), rng.integers(0, 6, len(mel)),
+                             rng.integers(0, 13, len(mel))], 1).astype(int))
+    whole = st.step(mel, fing)
+    st.reset()
     parts, i = [], 0
     while i < len(mel):
         n = int(rng.integers(1, 9))
-        parts.append(st.step(mel[i : i + n]).joints)
+        parts.append(st.step(mel[i : i + n], fing[i : i + n]).joints)
         i += n
     assert np.max(np.abs(np.concatenate(parts) - whole.joints)) <= 1e-4
     st.reset()
-    ones = [st.step(mel[j : j + 1]) for j in range(len(mel))]  # the bound one-frame path throughout
+    ones = [st.step(mel[j : j + 1], fing[j : j + 1]) for j in range(len(mel))]  # the bound one-frame path
     np.testing.assert_allclose(np.concatenate([o.joints for o in ones]), whole.joints, atol=1e-4)
     for h in L.HEADS:  # each call's answers are its own, not views of buffers the next call overwrites
         np.testing.assert_allclose(np.concatenate([o.posteriors[h] for o in ones]), whole.posteriors[h],
                                    atol=1e-4)
     st.reset()
-    cold = np.concatenate([(st.reset(), st.step(mel[j : j + 4]).joints)[1] for j in range(0, len(mel), 4)])
+    cold = np.concatenate([(st.reset(), st.step(mel[j : j + 4], fing[j : j + 4]).joints)[1]
+                           for j in range(0, len(mel), 4)])
     assert np.max(np.abs(cold - whole.joints)) > 1e-3  # resetting every call loses the context
     assert whole.codes().shape == (len(mel), 4) and whole.codes().dtype == np.int8
     assert np.all((whole.confidence() > 0) & (whole.confidence() <= 1))
@@ -92,6 +104,8 @@ def test_stepper_carries_state_across_calls(test_models):
         assert np.mean(one_codes[:, j] == whole.codes()[:, j]) > 0.99  # ties within 1e-4 may differ
     rebuilt = StepOutput(whole.posteriors, whole.joints)  # built from posteriors alone (as offline code does)
     assert np.array_equal(rebuilt.codes(), whole.codes()) and np.array_equal(rebuilt.heads, whole.heads)
+    with pytest.raises(ValueError, match=r"expected fingering rows \(3, 24\)"):
+        st.step(mel[:3], fing[:2])
 
 
 def test_stepper_refuses_files_that_are_not_models(tmp_path):
@@ -169,11 +183,15 @@ def test_chunking_does_not_change_the_frames(test_models, k):
 
 
 def test_lookahead_frames_match_the_stepper_offline(test_models):
-    """Engine frame f (look-ahead 2) is the stepper's output row f + 2 over the whole file."""
+    """Engine frame f (look-ahead 2) is the stepper's output row f + 2 over the whole file, the motion
+    network fed the fingering the engine decoded for frame f."""
     x = _audio(2.0)
     _, rec = _run(test_models[2], x, [333] * 200, smoother=None)
     st = Stepper(test_models[2])
-    ref = st.step(logmel(x.astype(np.float64))).joints
+    mel = logmel(x.astype(np.float64))
+    codes = np.stack([rec[h] for h in L.HEADS], 1)
+    fing = np.concatenate([np.stack([NONE_ROW] * 2), rows_of(codes)])[: len(mel)]
+    ref = st.step(mel, fing).joints
     np.testing.assert_allclose(rec["joints"][: len(ref) - 2], ref[2:], atol=1e-4)
 
 

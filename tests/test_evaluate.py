@@ -1,6 +1,7 @@
 """Evaluation end to end on a tiny synthetic dataset: runs trained for a few steps, report checked."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -191,7 +192,9 @@ def test_evaluate_end_to_end(tiny, runs, tmp_path):
 
 
 def test_model_files_are_evaluated_as_the_engine_runs_them(tiny, runs, tmp_path):
-    """Exported files (float and int8) of the causal run, streamed through onnxruntime, score as the run."""
+    """Exported files (float and int8) of the causal run, streamed through the engine: the bow scores as
+    the run (the same network), string/finger/position are the decoded fingering of the heard pitch, and
+    the motion that plays it stays near the run's."""
     from offline_train.training import export as EX
     from realtime.stepper import Stepper
 
@@ -206,10 +209,24 @@ def test_model_files_are_evaluated_as_the_engine_runs_them(tiny, runs, tmp_path)
                     "--out", str(out), "--device", "cpu"]) == 0
     res = json.loads((out / "eval.json").read_text())
     files, causal = res["model_files"], res["causal"]
-    assert files["fp32"]["L1"] == pytest.approx(causal["L1"], rel=1e-4)
-    for h in L.HEADS:
-        assert files["fp32"]["acc_frame"][h] == pytest.approx(causal["acc_frame"][h], abs=0.02)
-    assert files["int8"]["L1"] == pytest.approx(causal["L1"], rel=0.1)
+    assert files["fp32"]["acc_frame"]["bow"] == pytest.approx(causal["acc_frame"]["bow"], abs=0.02)
+    assert files["fp32"]["L1"] < 1.5 * causal["L1"]
+    assert files["int8"]["L1"] == pytest.approx(files["fp32"]["L1"], rel=0.1)
+    # every decoded fingering of a heard note plays that note: it shares a pitch with the labelled one
+    from models import fingering as FG
+
+    st = Stepper(fp32)
+    consistent = total = 0
+    for f in sorted((tiny / "test").glob("*.npz")):
+        z = np.load(f)
+        take = SimpleNamespace(name=f.stem, mel=z["mel"])
+        codes = EV.stream_model_file(st, take, z["audio"], int(z["sr"])).codes()
+        lab = z["labels"]
+        for c, t in zip(codes, lab, strict=True):
+            if t[1] != L.NONE["string"] and c[1] != L.NONE["string"]:
+                total += 1
+                consistent += bool(FG.pitches_of(c[1], c[3], c[2]) & FG.pitches_of(t[1], t[3], t[2]))
+    assert total > 300 and consistent / total > 0.9, (consistent, total)
     assert "int8 weights" in files["int8"]["run"]
     lines = (out / "eval.md").read_text().splitlines()
     header = next(line for line in lines if line.startswith("| metric |"))

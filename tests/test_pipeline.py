@@ -41,7 +41,10 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
         res = json.loads((ship / f).read_text())
         assert {"causal", "bidirectional", "baselines", "model_files"} <= set(res)
         assert set(res["model_files"]) == set(PL.MODEL_FILES)
-        assert res["model_files"]["default-fp32.onnx"]["L1"] == pytest.approx(res["causal"]["L1"], rel=1e-4)
+        # the file as the engine runs it: the same bow network; the motion plays the decoded fingering
+        fp32 = res["model_files"]["default-fp32.onnx"]
+        assert fp32["acc_frame"]["bow"] == pytest.approx(res["causal"]["acc_frame"]["bow"], abs=0.02)
+        assert fp32["L1"] < 1.5 * res["causal"]["L1"]
     assert "latency_sweep" in json.loads((ship / "default.eval.json").read_text())
     md = (ship / "default.eval.md").read_text()
     assert "--bf-steps 6 --bf-schedule cosine --bow-weight 3" in md and "default.onnx (model file)" in md

@@ -110,12 +110,13 @@ def analyse(takes: list, posts: list[np.ndarray], lambdas=LAMBDAS, log=print) ->
     return res
 
 
-def model_file_posteriors(model: Path, takes: list) -> list[np.ndarray]:
-    """Each take's bow posteriors (T, 3) from a streaming model file, aligned with the frames."""
-    from .evaluate import open_model_file, stream_model_file
+def model_file_posteriors(model: Path, takes: list, data: Path, split: str) -> list[np.ndarray]:
+    """Each take's bow posteriors (T, 3) from a streaming model file (streamed as the engine does),
+    aligned with the frames."""
+    from .evaluate import open_model_file, stream_model_file, take_audio
 
     st = open_model_file(model, takes[0].fps)
-    return [stream_model_file(st, t).posteriors["bow"] for t in takes]
+    return [stream_model_file(st, t, *take_audio(data, split, t.name)).posteriors["bow"] for t in takes]
 
 
 def main(argv=None) -> int:
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
         print(f"bow_parity: no {a.split} takes with notes{where} in {a.data}",
               file=sys.stderr)
         return 2
-    res = analyse(takes, model_file_posteriors(a.model, takes))
+    res = analyse(takes, model_file_posteriors(a.model, takes, a.data, a.split))
     if a.out:
         a.out.write_text(json.dumps(res, indent=2))
     return 0

@@ -270,28 +270,62 @@ def open_model_file(path: Path, fps: int):
     return st
 
 
-def stream_model_file(stepper, take: Take):
-    """A model file's outputs for a whole take, streamed in blocks with the states carried.
+def take_audio(data: Path, split: str, name: str) -> tuple[np.ndarray, int]:
+    """A built take's audio (N,) float32 and its rate, from its npz; EvalError when the file has none."""
+    path = Path(data) / split / f"{name}.npz"
+    with np.load(path, allow_pickle=False) as z:
+        if "audio" not in z.files:
+            raise EvalError(f"{path}: no audio; a model file is evaluated on audio, as the engine hears it")
+        return z["audio"].astype(np.float32), int(z["sr"]) if "sr" in z.files else F.SAMPLE_RATE
 
-    Returns a :class:`realtime.stepper.StepOutput` aligned with the frames
-    (look-ahead undone): posteriors (T, C) per head, joints (T, 75, 3) body-normalised m.
+
+def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int):
+    """A model file's answers for a whole take, exactly as the engine gives them: the take's audio streamed
+    through :class:`realtime.engine.Engine` (features, the heard pitch, the decoded fingering the motion
+    network plays, the model's states carried), unpaced and unsmoothed, one hop a chunk.
+
+    Returns a :class:`realtime.stepper.StepOutput` aligned with the frames (look-ahead undone): posteriors
+    (T, C) per head, joints (T, 75, 3) body-normalised m, and the engine's codes (``codes()``: bow as the
+    network says, string, finger and position as decoded).
     """
-    from realtime.stepper import StepOutput
+    from realtime.engine import Engine
+    from realtime.record import Recorder
+    from realtime.sources import Chunk
 
-    stepper.reset()
-    mel = take.mel.astype(np.float32)
-    outs = [stepper.step(mel[i : i + MODEL_FILE_BLOCK]) for i in range(0, len(mel), MODEL_FILE_BLOCK)]
-    k = stepper.lookahead
-    post = {h: TR.align_lookahead(np.concatenate([o.posteriors[h] for o in outs]), k) for h in L.HEADS}
-    return StepOutput(post, TR.align_lookahead(np.concatenate([o.joints for o in outs]), k))
+    if sr != stepper.info.sample_rate:
+        import soxr
+
+        audio = soxr.resample(audio, sr, stepper.info.sample_rate)
+    rec = Recorder()
+    engine = Engine(stepper, [rec], max_lag_s=None)
+    hop, n = stepper.info.features.hop, len(take.mel)
+    x = np.asarray(audio, dtype=np.float32)[: n * hop]
+    chunks = (Chunk(x[i : i + hop], 0.0, (i + len(x[i : i + hop])) / stepper.info.sample_rate)
+              for i in range(0, len(x), hop))
+    engine.run(chunks, flush=True)
+    arr = rec.arrays(stepper.fps)
+    if len(arr["joints"]) != n:
+        raise EvalError(f"{take.name}: the engine answered {len(arr['joints'])} frames for {n} mel frames")
+    return _Streamed({h: arr[f"post_{h}"] for h in L.HEADS}, arr["joints"],
+                     np.stack([arr[h] for h in L.HEADS], 1))
 
 
-def predict_model_file(stepper, take: Take) -> tuple[np.ndarray, np.ndarray]:
-    """A model file's answers for a whole take, streamed.
+class _Streamed:
+    """What :func:`stream_model_file` returns: the engine's posteriors, joints and codes of a take."""
+
+    def __init__(self, posteriors: dict[str, np.ndarray], joints: np.ndarray, codes: np.ndarray) -> None:
+        self.posteriors, self.joints, self._codes = posteriors, joints, codes
+
+    def codes(self) -> np.ndarray:
+        return self._codes
+
+
+def predict_model_file(stepper, take: Take, audio: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
+    """A model file's answers for a whole take, streamed as the engine does.
 
     Returns joints (T, 75, 3) m of the take's player and codes (T, 4), aligned with the frames.
     """
-    out = stream_model_file(stepper, take)
+    out = stream_model_file(stepper, take, audio, sr)
     return out.joints.astype(np.float64) * take.scale, out.codes()
 
 
@@ -529,7 +563,10 @@ def evaluate(data: Path, causal: Path, out: Path, *, bidirectional: Path | None 
                 add_take_metrics(STREAMED, reports, et, smooth_as_streamed(j, t.fps), None, norm, dtw_stride,
                                  f"{run.path} + the engine's One Euro smoothing")
         for name, (path, stepper) in steppers.items():
-            j, lab = predict_model_file(stepper, t)
+            if et.audio is None:
+                raise EvalError(f"--model-file {path}: take {t.name} has no audio; a model file is evaluated "
+                                "on the audio, as the engine hears it")
+            j, lab = predict_model_file(stepper, t, et.audio, et.sr)
             add_take_metrics(name, file_reports, et, j, lab, norm, dtw_stride,
                              f"{path} ({stepper.info.weights} weights, onnxruntime)")
         for name, run in base_runs.items():

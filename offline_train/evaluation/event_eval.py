@@ -80,11 +80,12 @@ def main(argv=None) -> int:
     takes = load_takes(a.data, a.split, a.source)
     if not takes:
         return SS.no_takes("event_eval", a)
-    from .evaluate import open_model_file, stream_model_file
+    from .evaluate import open_model_file, stream_model_file, take_audio
 
     fps = takes[0].fps
     st = open_model_file(a.model, fps)
-    codes = [stream_model_file(st, cast(Any, t)).codes().astype(np.int64) for t in takes]
+    codes = [stream_model_file(st, cast(Any, t), *take_audio(a.data, a.split, t.name)).codes()
+             .astype(np.int64) for t in takes]
     default = HoldConfig()
     res: dict = {"split": a.split, "source": a.source or "all", "takes": len(takes), "model": str(a.model),
                  "tolerance_s": TOLERANCE_S}

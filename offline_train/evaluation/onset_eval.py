@@ -81,10 +81,11 @@ def main(argv=None) -> int:
                  "config": {k: getattr(OnsetConfig(), k) for k in TUNE_GRID}}
     res["spectral_flux"] = score([onsets(t.mel, fps) for t in takes], truths, fps)
     if a.model is not None:
-        from .evaluate import open_model_file, stream_model_file
+        from .evaluate import open_model_file, stream_model_file, take_audio
 
         st = open_model_file(a.model, fps)
-        codes = [stream_model_file(st, cast(Any, t)).codes() for t in takes]  # it reads the take's mel only
+        codes = [stream_model_file(st, cast(Any, t), *take_audio(a.data, a.split, t.name)).codes()
+                 for t in takes]
         res["label_rule"] = score([label_rule(c) for c in codes], truths, fps)
     for name in ("spectral_flux", "label_rule"):
         if name in res:
