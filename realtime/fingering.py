@@ -160,7 +160,7 @@ class FingeringDecoder:
         emit = (np.maximum(np.log(np.maximum(post["string"][s], 1e-30)), floor)
                 + np.maximum(np.log(np.maximum(post["position"][p], 1e-30)), floor)
                 + np.maximum(np.log(np.maximum(post["finger"][f], 1e-30)), floor) - prior)
-        if self._prev is None:
+        if self._prev is None or self._delta is None:
             delta = emit
         else:
             i = self._prev
