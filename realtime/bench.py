@@ -56,6 +56,7 @@ from models import labels as L
 from . import events as EV
 from . import onsets as ON
 from .fingering import fingering_row
+from .pitch import PitchStream
 from .stats import Histogram
 
 DEMO = Path(__file__).resolve().parent / "demo"
@@ -148,6 +149,20 @@ def step_cost(model: Path, frames: int = 3000, threads: int = 1, stepper=None) -
         st.step(mel[i : i + 1], none)
         h.add(1000 * (time.perf_counter() - t0))
     return h.summary()
+
+
+def pitch_cost(pitch: PitchStream, seconds: float = 10.0) -> dict:
+    """µs per frame of the pitch tracker on the demo's audio, one frame at a time (p50, p99)."""
+    from .capture import model_rate_audio
+
+    x = model_rate_audio(DEMO_AUDIO)[: int(seconds * pitch.sample_rate)]
+    pitch.reset()
+    us = []
+    for i in range(0, len(x) - pitch.hop + 1, pitch.hop):
+        t0 = time.perf_counter()
+        pitch.push(x[i : i + pitch.hop])
+        us.append(1e6 * (time.perf_counter() - t0))
+    return {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1)}
 
 
 def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[[], None] | None = None,
@@ -516,7 +531,15 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
 
     stepper = Stepper(model, threads=threads)
     res["weights"] = stepper.info.weights
-    log(f"bench: model {model} ({res['weights']} weights)")
+    pitch = PitchStream(stepper.info.features)
+    res["pitch"] = {"tracker": "YIN, causal (realtime.pitch)", "lookahead_ms": pitch.cfg.lookahead_ms,
+                    "window_ms": 1000 * pitch.window / pitch.sample_rate, "cost_us": pitch_cost(pitch)}
+    hop, sr = stepper.info.features.hop, stepper.info.sample_rate
+    res["algorithmic_latency_ms"] = 1000 * (hop + pitch.lookahead + stepper.lookahead * hop) / sr
+    log(f"bench: model {model} ({res['weights']} weights); the pitch tracker looks "
+        f"{pitch.cfg.lookahead_ms:g} ms past a frame ({res['pitch']['window_ms']:.0f} ms window, "
+        f"{res['pitch']['cost_us']['p50']:.0f} µs a frame p50); algorithmic latency "
+        f"{res['algorithmic_latency_ms']:.1f} ms (a hop, the pitch's and the model's look-ahead)")
     if "step" in todo:
         res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
         log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "

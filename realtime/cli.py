@@ -23,7 +23,9 @@ from models import skeleton as S
 from .engine import MAX_LAG_S
 from .errors import EngineError
 from .events import HoldConfig
+from .fingering import DecoderConfig
 from .onsets import OnsetConfig
+from .pitch import PitchConfig, PitchStream
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
@@ -54,6 +56,11 @@ def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
     p.add_argument("--string-hold", type=float, default=HoldConfig.string_ms, metavar="MS",
                    help=f"the same for a new string (default {HoldConfig.string_ms:g} ms; near an onset "
                         f"{HoldConfig.string_onset_ms:g} ms)")
+    p.add_argument("--pitch-lookahead", type=float, default=PitchConfig.lookahead_ms, metavar="MS",
+                   help=f"how far past a frame the pitch tracker may listen (0–50 ms, default "
+                        f"{PitchConfig.lookahead_ms:g}; every frame then comes that much later)")
+    p.add_argument("--a4", type=float, default=DecoderConfig.a4_hz, metavar="HZ",
+                   help=f"the tuning the heard pitch is read against (default {DecoderConfig.a4_hz:g} Hz)")
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
@@ -184,8 +191,13 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
         hold = HoldConfig(bow_ms=a.bow_hold, string_ms=a.string_hold)
     except ValueError as e:
         raise EngineError(f"--bow-hold/--string-hold: {e}") from e
+    try:
+        pitch = PitchStream(stepper.info.features, PitchConfig(lookahead_ms=a.pitch_lookahead))
+        decoder = DecoderConfig(a4_hz=a.a4)
+    except ValueError as e:
+        raise EngineError(f"--pitch-lookahead/--a4: {e}") from e
     return Engine(stepper, sinks, rate=rate, height_m=a.height, smoother=smoother, onsets=onsets,
-                  event_hold=hold, max_lag_s=max_lag_s, on_status=on_status)
+                  event_hold=hold, max_lag_s=max_lag_s, pitch=pitch, decoder=decoder, on_status=on_status)
 
 
 def make_outputs(a):

@@ -77,8 +77,10 @@ class DecoderConfig:
                 raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"decoder min_confidence must be in [0, 1], got {self.min_confidence!r}")
-        if not 0 < self.posterior_floor < 1 or not self.a4_hz > 0:
-            raise ValueError("decoder posterior_floor must be in (0, 1) and a4_hz > 0")
+        if not 0 < self.posterior_floor < 1:
+            raise ValueError(f"decoder posterior_floor must be in (0, 1), got {self.posterior_floor!r}")
+        if not 380.0 <= self.a4_hz <= 480.0:
+            raise ValueError(f"the tuning a4_hz must be within 380–480 Hz, got {self.a4_hz!r}")
 
 
 def _candidates(pitch: int, cfg: DecoderConfig) -> tuple[np.ndarray, np.ndarray]:
