@@ -70,14 +70,15 @@ data-source:
 # The default model from nothing: every run, the evaluation, the export; shipped to models/pretrained.
 model: setup data-source
 	@[ -d data/full/train ] || $(MAKE) data
-	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained
+	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained --real $(DATA)/real
 
-# The full training set: every YTVF and TNUA piece and 200 music21 tunes, FluidSynth and built-in sounds.
+# The full training set: every YTVF and TNUA piece and 200 music21 tunes; FluidSynth, built-in and real
+# sampled violin sounds, through real rooms.
 data: system-deps setup data-source
 	@[ -d $(DATA)/ytvf ] && [ -d $(DATA)/tnua ] || { echo "data: no YTVF/TNUA annotations at $(DATA):\
 	 run make fetch-data, or pass DATA=/path/to/data"; exit 1; }
 	$(PY) -m offline_train.dataset.build --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
-		--out data/full --renderer mixed --seed 0
+		--real $(DATA)/real --out data/full --renderer mixed --seed 0
 
 test: system-deps setup data-source
 	SYNCVIOLIN_DATA=$(abspath $(DATA)) SYNCVIOLIN_DATA_FROM="$(DATA_FROM)" $(PY) -m pytest -q

@@ -31,6 +31,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from .evaluation.real_audio import default_real_root
+
 #: (name, extra train arguments); the order is the order of work
 #: the bidirectional reference keeps its best validated checkpoint (validated every 500 steps: its motion
 #: stage was best at 500 and 6 % worse at 3000), so the causal model is measured against the reference at
@@ -97,6 +99,20 @@ def evaluate_cmd(a, out: Path, extra: tuple[str, ...] = (), sweep: bool = True) 
     return cmd
 
 
+def real_md(res: dict) -> str:
+    """The real-audio figures (:mod:`offline_train.evaluation.real_audio`) as a section of the model card."""
+    rn, rp = res["real_notes"], res["real_phrases"]
+    return ("## Real recordings (`default.eval.json`: `real_audio`)\n\n"
+            f"| measured as the engine streams it | the model | the pitch rule |\n|---|---|---|\n"
+            f"| real Iowa notes ({rn['n']}): string | {rn['string_acc']:.3f} | "
+            f"{rn['rule_string_acc']:.3f} |\n"
+            f"| … the {rn['n_held_out']} held out of the sampler | {rn['held_out_string_acc']:.3f} | "
+            f"{rn['held_out_rule_string_acc']:.3f} |\n"
+            f"| Coler2011 phrases ({rp['voiced_frames']} voiced frames): raw pitch accuracy | "
+            f"{rp['raw_pitch_acc']:.3f} | – |\n"
+            f"| … fingering–pitch consistency (±1 semitone) | {rp['consistency']:.3f} | – |\n\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_train.pipeline",
                                  description=__doc__.split("\n\n")[0])
@@ -114,6 +130,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per training")
     ap.add_argument("--dtw-stride", type=int, default=4, help="DTW on every n-th frame (exact DTW is O(T²))")
     ap.add_argument("--ship", type=Path, default=None, help="copy default.onnx + evaluation here")
+    ap.add_argument("--real", type=Path, default=None,
+                    help="the real recordings (iowa_violin/, coler2011_violin/) the shipped file is measured "
+                         "on (default ../shared/data/real, else data/sources/real; skipped when absent)")
     a = ap.parse_args(argv)
     if not (a.data / "train").is_dir():
         ap.error(f"{a.data}: no train/ folder; build the data first (make data)")
@@ -143,6 +162,16 @@ def main(argv=None) -> int:
     for name, p in procs.items():
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")
+    real = a.real or default_real_root()
+    real_res = None
+    if (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir():
+        print(f"pipeline: the engine on real recordings ({real}) → {a.runs / 'real'}", flush=True)
+        subprocess.check_call(_py("offline_train.evaluation.real_audio", "--model",
+                                  str(a.runs / "default.onnx"),
+                                  "--real", str(real), "--out", str(a.runs / "real")))
+        real_res = json.loads((a.runs / "real" / "real_audio.json").read_text())
+    else:
+        print(f"pipeline: no real recordings at {real}: the real-audio measurement is skipped", flush=True)
     timing = {"train_wall_s": round(train_wall, 1), "jobs": a.jobs, "threads": a.threads, "steps": a.steps,
               "bf_steps": a.bf_steps, "bf_schedule": a.bf_schedule,
               "run_s": {k: round(v, 1) for k, v in secs.items()},
@@ -153,7 +182,10 @@ def main(argv=None) -> int:
         a.ship.mkdir(parents=True, exist_ok=True)
         for name in MODEL_FILES:
             shutil.copy(a.runs / name, a.ship / name)
-        shutil.copy(a.runs / "eval-ytvf" / "eval.json", a.ship / "default.eval.json")
+        ev = json.loads((a.runs / "eval-ytvf" / "eval.json").read_text())
+        if real_res is not None:
+            ev["real_audio"] = real_res
+        (a.ship / "default.eval.json").write_text(json.dumps(ev, indent=1))
         shutil.copy(a.runs / "eval" / "eval.json", a.ship / "default.eval-all.json")
         md = (a.runs / "eval" / "eval.md").read_text()
         md_y = (a.runs / "eval-ytvf" / "eval.md").read_text()
@@ -163,6 +195,7 @@ def main(argv=None) -> int:
             f"--bf-steps {a.bf_steps} --bf-schedule {a.bf_schedule} --bow-weight {a.bow_weight:g}`; "
             + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread).\n\n"
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
+            + (real_md(real_res) if real_res is not None else "")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"
             f"## Every test piece: YTVF, TNUA, music21 (`default.eval-all.json`)\n\n{md}\n")
         print(f"pipeline: shipped {', '.join(MODEL_FILES)}, default.eval.json, default.eval.md to {a.ship}",

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 from test_evaluate import make_take
 
 from offline_train import pipeline as PL
@@ -27,8 +28,11 @@ def ytvf_tiny(tmp_path_factory):
 
 def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
     runs, ship = tmp_path / "runs", tmp_path / "ship"
+    real = SHARED_DATA / "real"
+    has_real = (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir()
     assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--bf-steps", "6",
-                    "--val-every", "4", "--jobs", "2", "--ship", str(ship)]) == 0
+                    "--val-every", "4", "--jobs", "2", "--ship", str(ship),
+                    "--real", str(real if has_real else tmp_path / "no-real")]) == 0
     for name, _ in PL.RUNS:
         assert (runs / name / "motion.pt").exists(), name
     args = json.loads((runs / "causal" / "config.json").read_text())["args"]
@@ -45,8 +49,15 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
         fp32 = res["model_files"]["default-fp32.onnx"]
         assert fp32["acc_frame"]["bow"] == pytest.approx(res["causal"]["acc_frame"]["bow"], abs=0.02)
         assert fp32["L1"] < 1.5 * res["causal"]["L1"]
-    assert "latency_sweep" in json.loads((ship / "default.eval.json").read_text())
+    shipped = json.loads((ship / "default.eval.json").read_text())
+    assert "latency_sweep" in shipped
     md = (ship / "default.eval.md").read_text()
+    # measured on the real recordings as the engine streams them, when they are there (CI has them)
+    assert ("real_audio" in shipped) == has_real and ("## Real recordings" in md) == has_real
+    if has_real:
+        rn, rp = shipped["real_audio"]["real_notes"], shipped["real_audio"]["real_phrases"]
+        assert rn["n"] == 58 and rn["n_held_out"] == 19 and 0 <= rn["string_acc"] <= 1
+        assert rp["voiced_frames"] > 2000 and rp["raw_pitch_acc"] > 0.85  # the tracker needs no training
     assert "--bf-steps 6 --bf-schedule cosine --bow-weight 3" in md and "default.onnx (model file)" in md
     timing = json.loads((runs / "timing.json").read_text())
     assert timing["steps"] == 4 and set(timing["run_s"]) == {n for n, _ in PL.RUNS}

@@ -279,42 +279,54 @@ def take_audio(data: Path, split: str, name: str) -> tuple[np.ndarray, int]:
         return z["audio"].astype(np.float32), int(z["sr"]) if "sr" in z.files else F.SAMPLE_RATE
 
 
-def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int):
-    """A model file's answers for a whole take, exactly as the engine gives them: the take's audio streamed
+def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = None):
+    """A model file's answers for a recording, exactly as the engine gives them: the audio streamed
     through :class:`realtime.engine.Engine` (features, the heard pitch, the decoded fingering the motion
-    network plays, the model's states carried), unpaced and unsmoothed, one hop a chunk.
+    network plays, the model's states carried), unpaced and unsmoothed, one hop a chunk; ``n_frames``:
+    the frames to answer (default all the audio holds).
 
-    Returns a :class:`realtime.stepper.StepOutput` aligned with the frames (look-ahead undone): posteriors
-    (T, C) per head, joints (T, 75, 3) body-normalised m, and the engine's codes (``codes()``: bow as the
-    network says, string, finger and position as decoded).
+    Returns :class:`Streamed`: posteriors (T, C) per head, joints (T, 75, 3) body-normalised m, the
+    engine's codes (bow as the network says; string, finger and position as decoded), heard f0 and
+    frame times, aligned with the frames (look-ahead undone).
     """
     from realtime.engine import Engine
     from realtime.record import Recorder
     from realtime.sources import Chunk
 
-    if sr != stepper.info.sample_rate:
+    rate = stepper.info.sample_rate
+    x = np.asarray(audio, dtype=np.float32)
+    if sr != rate:
         import soxr
 
-        audio = soxr.resample(audio, sr, stepper.info.sample_rate)
+        x = soxr.resample(x, sr, rate).astype(np.float32)
+    hop = stepper.info.features.hop
+    if n_frames is not None:
+        x = x[: n_frames * hop]
     rec = Recorder()
     engine = Engine(stepper, [rec], max_lag_s=None)
-    hop, n = stepper.info.features.hop, len(take.mel)
-    x = np.asarray(audio, dtype=np.float32)[: n * hop]
-    chunks = (Chunk(x[i : i + hop], 0.0, (i + len(x[i : i + hop])) / stepper.info.sample_rate)
-              for i in range(0, len(x), hop))
-    engine.run(chunks, flush=True)
-    arr = rec.arrays(stepper.fps)
-    if len(arr["joints"]) != n:
-        raise EvalError(f"{take.name}: the engine answered {len(arr['joints'])} frames for {n} mel frames")
-    return _Streamed({h: arr[f"post_{h}"] for h in L.HEADS}, arr["joints"],
-                     np.stack([arr[h] for h in L.HEADS], 1))
+    engine.run((Chunk(x[i : i + hop], 0.0, min(i + hop, len(x)) / rate) for i in range(0, len(x), hop)),
+               flush=True)
+    a = rec.arrays(stepper.fps)
+    return Streamed({h: a[f"post_{h}"] for h in L.HEADS}, a["joints"], np.stack([a[h] for h in L.HEADS], 1),
+                    a["pitch_hz"], a["time"])
 
 
-class _Streamed:
-    """What :func:`stream_model_file` returns: the engine's posteriors, joints and codes of a take."""
+def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int):
+    """:func:`stream_audio` of a take: one answer per mel frame of the take (checked)."""
+    out = stream_audio(stepper, audio, sr, len(take.mel))
+    if len(out.joints) != len(take.mel):
+        raise EvalError(f"{take.name}: the engine answered {len(out.joints)} frames for {len(take.mel)} mel "
+                        "frames")
+    return out
 
-    def __init__(self, posteriors: dict[str, np.ndarray], joints: np.ndarray, codes: np.ndarray) -> None:
+
+class Streamed:
+    """What :func:`stream_audio` returns: the engine's answers for a recording, frame by frame."""
+
+    def __init__(self, posteriors: dict[str, np.ndarray], joints: np.ndarray, codes: np.ndarray,
+                 pitch_hz: np.ndarray, time_s: np.ndarray) -> None:
         self.posteriors, self.joints, self._codes = posteriors, joints, codes
+        self.pitch_hz, self.time = pitch_hz, time_s
 
     def codes(self) -> np.ndarray:
         return self._codes

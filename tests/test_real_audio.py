@@ -1,0 +1,58 @@
+"""offline_train.evaluation.real_audio: its scoring on known cases; the shipped model on real recordings."""
+
+import json
+
+import numpy as np
+from conftest import data_dir
+
+from models import labels as L
+from offline_train.evaluation import real_audio as RA
+
+NONE_S = L.NONE["string"]
+
+
+def codes(string, position, finger, n=1):
+    return np.tile([0, string, finger, position], (n, 1))
+
+
+def test_a_note_is_on_the_string_heard_most_over_its_pitched_frames():
+    c = np.concatenate([codes(L.A, 0, 1, 3), codes(L.D, 4, 3, 5), codes(NONE_S, 12, 5, 4)])
+    pitch = np.r_[np.full(3, 494.0), np.full(5, 494.0), np.zeros(4)]
+    assert RA.note_string(c, pitch) == L.D
+    # frames without a heard pitch do not count while there are some with one
+    pitch[:3], pitch[3:8] = 494.0, 0.0
+    assert RA.note_string(c, pitch) == L.A
+    assert RA.note_string(codes(NONE_S, 12, 5, 6), np.zeros(6)) == NONE_S
+    assert RA.rule_string(np.full(10, 196.0)) == L.G and RA.rule_string(np.full(4, 880.0)) == L.E
+    assert RA.rule_string(np.zeros(4)) == NONE_S
+
+
+def test_the_reference_is_put_on_the_engine_grid_and_consistency_allows_a_semitone():
+    ref = np.array([[0.100, 440.0], [0.1058, 440.0], [0.1116, 466.2], [0.500, 220.0]])
+    times = np.array([0.05, 0.1, 0.11, 0.3, 0.5])
+    on = RA.reference_on_grid(ref, times)
+    assert on[0] == 0 and on[3] == 0 and on[4] == 220.0 and 440 <= on[2] <= 466.2 and on[1] == 440.0
+    c = np.concatenate([codes(L.A, 0, 0), codes(L.A, 0, 3), codes(L.E, 0, 0), codes(NONE_S, 12, 5)])
+    f = np.array([440.0, 440.0, 440.0, 440.0])  # A4: open A plays it; the A string's ring finger (C#5–D5)
+    # does not, nor open E, nor "none"
+    assert RA.consistent(c, f).tolist() == [True, False, False, False]
+    assert RA.consistent(codes(L.A, 0, 1), np.array([466.2])).tolist() == [True]  # B♭4 ± 1 ∋ B4
+    assert RA.consistent(codes(L.A, 0, 1), np.array([0.0])).tolist() == [False]
+
+
+def test_the_shipped_model_on_real_notes_and_a_real_phrase(tmp_path):
+    real = data_dir("real/iowa_violin").parent
+    data_dir("real/coler2011_violin")
+    out = tmp_path / "real"
+    assert RA.main(["--model", "models/pretrained/default.onnx", "--real", str(real), "--out", str(out),
+                    "--plot", str(out)]) == 0
+    res = json.loads((out / "real_audio.json").read_text())
+    rn, rp = res["real_notes"], res["real_phrases"]
+    assert rn["n"] == 58 and rn["n_held_out"] == 19 and len(rn["notes"]) == 58
+    assert sum(sum(row.values()) for row in rn["confusion"].values()) == 58
+    # the tracker hears the real phrases (measured 0.923 pooled); the decoded fingering plays the note on
+    # most voiced frames (0.82 pooled, 0.80–0.98 per phrase; violin_4 lies below the violin's open G,
+    # where no fingering can)
+    assert rp["raw_pitch_acc"] > 0.88 and rp["consistency"] > 0.75
+    assert all(p["consistency"] > 0.75 for name, p in rp["phrases"].items() if name != "violin_4")
+    assert (out / "real_notes_confusion.png").stat().st_size > 10_000 and (out / "real_phrase.png").is_file()
