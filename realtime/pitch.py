@@ -10,11 +10,12 @@ the pitch is as causal as the features). Per frame:
 1. the squared difference ``d(τ)`` for every lag from :data:`FMAX_HZ` down to :data:`FMIN_HZ`
    (a violin's range with room for tuning and vibrato), its cumulative-mean normalisation ``d'(τ)``;
 2. the first dip of ``d'`` below :attr:`PitchConfig.threshold` (the smallest lag that is a local
-   minimum there: the fundamental, not a sub-octave), else the global minimum; a parabola through
+   minimum there: the fundamental, not a sub-octave; a strict threshold keeps a strong second
+   harmonic from passing for the note an octave up), else the global minimum; a parabola through
    the raw difference at the minimum and its neighbours gives the lag between samples;
 3. f0 = sample rate / lag and a confidence of ``1 - d'(lag)`` (0 when the window's peak is below
-   :attr:`PitchConfig.silence_peak`, or when the dip is not below the threshold); f0 is reported as 0
-   where the confidence is under :attr:`PitchConfig.voiced`.
+   :attr:`PitchConfig.silence_peak`); f0 is reported as 0 where the confidence is under
+   :attr:`PitchConfig.voiced`.
 
 Which tracker runs here was chosen by measurement on real violin recordings
 (``python -m offline_train.evaluation.pitch_trackers``; README, *Pitch in the loop*). The per-frame
@@ -41,8 +42,8 @@ class PitchConfig:
     """The tracker's settings."""
 
     lookahead_ms: float = 0.0  # how far past the frame's last sample the window may reach (≤ 50 ms)
-    threshold: float = 0.2  # YIN's absolute threshold on the normalised difference
-    voiced: float = 0.5  # confidence from which a frame's f0 is reported (else 0)
+    threshold: float = 0.1  # YIN's absolute threshold on the normalised difference (the period's dip)
+    voiced: float = 0.7  # confidence from which a frame's f0 is reported (else 0): d' at most 0.3
     silence_peak: float = 1e-3  # a window peaking below this is silence (confidence 0)
 
     def __post_init__(self) -> None:
@@ -141,7 +142,7 @@ class PitchStream:
                          self.tau_max, self.cfg.threshold, self.cfg.silence_peak)
         if lag <= 0.0:
             return 0.0, 0.0
-        conf = max(0.0, 1.0 - dmin) if dmin < self.cfg.threshold else 0.0
+        conf = max(0.0, 1.0 - dmin)
         return (self.sample_rate / lag if conf >= self.cfg.voiced else 0.0), conf
 
     def push(self, samples: np.ndarray) -> list[tuple[float, float]]:
