@@ -50,8 +50,8 @@ def test_the_shipped_model_on_real_notes_and_a_real_phrase(tmp_path):
     rn, rp = res["real_notes"], res["real_phrases"]
     assert rn["n"] == 58 and rn["n_held_out"] == 19 and len(rn["notes"]) == 58
     assert sum(sum(row.values()) for row in rn["confusion"].values()) == 58
-    # the tracker hears the real phrases (measured 0.923 pooled); the decoded fingering plays the note on
-    # most voiced frames (0.82 pooled, 0.80–0.98 per phrase; violin_4 lies below the violin's open G,
+    # the tracker hears the real phrases (measured 0.951 pooled); the decoded fingering plays the note on
+    # most voiced frames (0.838 pooled, 0.80–0.98 per phrase; violin_4 lies below the violin's open G,
     # where no fingering can)
     assert rp["raw_pitch_acc"] > 0.88 and rp["consistency"] > 0.75
     assert all(p["consistency"] > 0.75 for name, p in rp["phrases"].items() if name != "violin_4")
