@@ -4,8 +4,12 @@ A receiver like any other (a UDP socket, python-osc's parser): it checks the
 stream end to end and records exactly what was streamed into a dataset-layout
 ``.npz`` that ``python -m offline_train.preview`` draws — ``joints`` (T, 75, 3)
 native metres (converted back from ``--coords``), ``labels`` (T, 4) from
-``/syncviolin/playing``, ``frame``/``time`` as received, ``received`` (T,)
-bool (False where a frame was missing and the previous one is repeated), and,
+``/syncviolin/playing``, ``pitch_hz`` and ``pitch_confidence`` (T,) float32
+from ``/syncviolin/pitch`` (the heard f0, 0 when unvoiced, and the tracker's
+confidence, as the ``infer`` npz has them), ``frame``/``time`` as received,
+``received`` (T,) bool (False where a frame's joints were missing and the
+previous frame's are repeated; labels and pitch likewise repeat the last
+received, and are the none codes and 0 Hz / 0 before the first), and,
 with ``--audio FILE``, the file's audio and log-mel for the preview's sound
 strip. It stops after ``--idle`` seconds without datagrams once the stream has
 begun, after ``--wait`` seconds if nothing ever arrives (an error), or on
@@ -27,7 +31,7 @@ from models import skeleton as S
 from models.features import SAMPLE_RATE, FeatureConfig, logmel
 
 from .errors import EngineError
-from .osc import ADDR_JOINTS, ADDR_PLAYING
+from .osc import ADDR_JOINTS, ADDR_PITCH, ADDR_PLAYING
 
 
 def parse(data: bytes) -> list[tuple[str, list]]:
@@ -46,6 +50,7 @@ class Capture:
     joints: dict[int, np.ndarray] = field(default_factory=dict)
     times: dict[int, float] = field(default_factory=dict)
     playing: dict[int, np.ndarray] = field(default_factory=dict)
+    pitch: dict[int, tuple[float, float]] = field(default_factory=dict)  # frame → (f0 Hz, confidence)
     counts: dict[str, int] = field(default_factory=dict)
     datagrams: int = 0
     bad: int = 0
@@ -64,6 +69,8 @@ class Capture:
                 self.joints[f] = S.native_coords(xyz, self.coords).astype(np.float32)
             elif address == ADDR_PLAYING and len(args) == 10:
                 self.playing[int(args[0])] = np.asarray(args[2:6], np.int8)
+            elif address == ADDR_PITCH and len(args) == 4:
+                self.pitch[int(args[0])] = (float(args[2]), float(args[3]))
 
     def arrays(self, fps: int, audio: np.ndarray | None = None) -> dict[str, Any]:
         if not self.joints:
@@ -73,17 +80,23 @@ class Capture:
         T = f1 - f0 + 1
         joints = np.zeros((T, S.N_JOINTS, 3), np.float32)
         labels = np.tile(L.NONE_ROW, (T, 1)).astype(np.int8)
+        pitch_hz = np.zeros(T, np.float32)  # unvoiced (0 Hz, confidence 0) until the first pitch arrives
+        pitch_conf = np.zeros(T, np.float32)
         received = np.zeros(T, bool)
-        last_j, last_l = self.joints[f0], L.NONE_ROW
+        last_j, last_l, last_p = self.joints[f0], L.NONE_ROW, (0.0, 0.0)
         for i, f in enumerate(range(f0, f1 + 1)):
             if f in self.joints:
                 last_j, received[i] = self.joints[f], True
             if f in self.playing:
                 last_l = self.playing[f]
+            if f in self.pitch:
+                last_p = self.pitch[f]
             joints[i], labels[i] = last_j, last_l
+            pitch_hz[i], pitch_conf[i] = last_p
         out = {"fps": np.int64(fps), "frame": np.arange(f0, f1 + 1), "received": received,
                "time": np.array([self.times.get(f, np.nan) for f in range(f0, f1 + 1)]),
-               "joints": joints, "labels": labels, "parents": S.PARENTS, "performer": np.str_("streamed"),
+               "joints": joints, "labels": labels, "pitch_hz": pitch_hz, "pitch_confidence": pitch_conf,
+               "parents": S.PARENTS, "performer": np.str_("streamed"),
                "source": np.str_("osc"), "name": np.str_("streamed over OSC")}
         hop = SAMPLE_RATE // fps
         if audio is None:

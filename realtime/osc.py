@@ -38,6 +38,7 @@ Joint coordinates follow the coordinate preset (``models.skeleton.convert_coords
 from __future__ import annotations
 
 import errno
+import math
 import socket
 import struct
 from collections.abc import Sequence
@@ -258,8 +259,13 @@ _PITCH_HEAD = _pad(ADDR_PITCH.encode()) + _pad(b",ifff")
 
 
 def pitch_datagram(frame: int, time_s: float, f0_hz: float, confidence: float) -> bytes:
-    """``/syncviolin/pitch i f f f``: frame, media time, heard f0 in Hz (0: unvoiced), confidence."""
-    return _PITCH_HEAD + struct.pack(">ifff", int(frame), float(time_s), float(f0_hz), float(confidence))
+    """``/syncviolin/pitch i f f f``: frame, media time, heard f0 in Hz (0: unvoiced), confidence (0…1; an f0
+    that is not a finite number within float32 goes out as 0, unvoiced)."""
+    f0 = float(f0_hz)
+    if not (math.isfinite(f0) and 0.0 <= f0 < 1e6):
+        f0, confidence = 0.0, 0.0
+    c = min(max(float(confidence), 0.0), 1.0) if math.isfinite(confidence) else 0.0
+    return _PITCH_HEAD + struct.pack(">ifff", int(frame), float(time_s), f0, c)
 
 
 def note_datagram(frame: int, time_s: float) -> bytes:

@@ -103,6 +103,10 @@ def test_replay_fast_streams_the_frames_infer_writes(test_models, tone, tmp_path
     np.testing.assert_allclose(got["joints"], z["joints"], atol=2e-5 if coords == "zup" else 1e-4)
     labels = np.stack([z[h] for h in L.HEADS], 1)
     np.testing.assert_array_equal(got["labels"], labels)
+    assert rx.cap.counts.get("/syncviolin/pitch") == len(z["frame"])  # one a frame
+    for key in ("pitch_hz", "pitch_confidence"):  # float32 on the wire as in the npz: the same numbers
+        assert got[key].dtype == np.float32
+        np.testing.assert_array_equal(got[key], z[key])
     st = json.loads(stats.read_text())
     assert st["frames"] == len(z["frame"]) and st["dropped"] == 0
     assert set(st["latency_ms"]) >= {"p50", "p95", "p99", "max"} and "compute_ms" in st
@@ -124,6 +128,7 @@ def test_paced_replay_keeps_time(test_models, tone, tmp_path, capsys):
     assert st["frames"] == 120 and st["sent"] == 60  # 30 of 60 frames a second
     assert rx.cap.counts.get("/syncviolin/playing") == 60
     assert rx.cap.counts.get("/syncviolin/joint/r_wrist") == 60
+    assert rx.cap.counts.get("/syncviolin/pitch") == 60  # after each sent frame's bundles
 
 
 def test_nan_inf_and_clipping_are_counted_not_fatal(test_models, tmp_path, capsys):
@@ -246,6 +251,40 @@ def test_listen_records_a_preview_ready_file(test_models, tone, tmp_path, capsys
     assert z is None
     # native frame again: the pelvis is above the floor (z up), not along y
     assert np.all(clip.joints[:, 0, 2] > clip.joints[:, 0, 1])
+    # the heard pitch, frame by frame as sent: what infer writes for the same file
+    pred = tmp_path / "pred.npz"
+    assert cli.main(["infer", str(tone), "--model", str(test_models[0]), "--out", str(pred), "--quiet"]) == 0
+    got, want = np.load(out), np.load(pred)
+    np.testing.assert_array_equal(got["frame"], want["frame"])
+    assert got["received"].all()
+    for key in ("pitch_hz", "pitch_confidence"):
+        assert got[key].shape == (len(clip.joints),) and got[key].dtype == np.float32
+        np.testing.assert_array_equal(got[key], want[key])
+    half = len(clip.joints) // 2  # the tone: 440 Hz, then 587.3 Hz
+    assert np.median(got["pitch_hz"][:half]) == pytest.approx(440.0, rel=1e-3)
+    assert np.median(got["pitch_hz"][half:]) == pytest.approx(587.3, rel=1e-3)
+
+
+def test_listen_aligns_the_pitch_with_its_frames_and_fills_gaps():
+    """A frame that never came repeats the last one (received False), pitch included; a frame whose pitch
+    did not come keeps the last pitch; none before the first is unvoiced (0 Hz, confidence 0)."""
+    from realtime.osc import datagrams_for_frame, pitch_datagram
+
+    joints = np.zeros((S.N_JOINTS, 3))
+    codes, conf = np.array([0, 1, 2, 3]), np.full(4, 0.5)
+    cap = Capture()
+    for f, pitch in [(10, None), (11, (440.0, 0.75)), (12, (0.0, 0.25)), (14, (587.5, 1.0)), (15, None)]:
+        for d in datagrams_for_frame(f, f / 60, joints, codes, conf):
+            cap.feed(d)
+        if pitch is not None:
+            cap.feed(pitch_datagram(f, f / 60, *pitch))
+    cap.feed(pitch_datagram(16, 16 / 60, 500.0, 1.0))  # after the last frame's joints: outside the take
+    z = cap.arrays(60)
+    np.testing.assert_array_equal(z["frame"], np.arange(10, 16))
+    np.testing.assert_array_equal(z["received"], [True, True, True, False, True, True])
+    np.testing.assert_array_equal(z["pitch_hz"], np.float32([0, 440, 0, 0, 587.5, 587.5]))
+    np.testing.assert_array_equal(z["pitch_confidence"], np.float32([0, 0.75, 0.25, 0.25, 1, 1]))
+    assert cap.counts["/syncviolin/pitch"] == 4
 
 
 @pytest.mark.integration
@@ -284,6 +323,16 @@ def test_the_pure_data_patch_receives_the_engine_stream(test_models, tone):
     assert codes.min() >= 0 and (codes < [3, 5, 6, 13]).all()
     joints = [int(s.split()[3]) for s in lines if s.startswith("syncviolin: joints frame")]
     assert joints[-T:] == list(range(T))
+    # every frame's heard pitch, just after its playing state (the tone: 440 Hz, then 587.3 Hz)
+    lines += reader.until(lambda s: s.startswith(f"syncviolin: pitch frame {T - 1} "), timeout=5)
+    pitch = [s.split() for s in lines if s.startswith("syncviolin: pitch frame")][-T:]
+    assert [int(p[3]) for p in pitch] == list(range(T))
+    f0 = np.array([float(p[7]) for p in pitch])
+    conf = np.array([float(p[9]) for p in pitch])
+    assert ((conf >= 0) & (conf <= 1)).all()
+    near = (np.abs(f0 / 440.0 - 1) < 2e-3) | (np.abs(f0 / 587.3 - 1) < 2e-3)
+    assert near.sum() >= T - 3, f0[~near]  # all but the frames at the change of note
+    assert np.abs(f0[:10] / 440 - 1).max() < 2e-3 and np.abs(f0[-10:] / 587.3 - 1).max() < 2e-3
 
 
 def test_a_looped_replay_stops_after_the_given_time(test_models, tone, tmp_path, capsys):

@@ -166,6 +166,32 @@ def test_joints_profile_bundles(frame_data):
     assert {t for x in d for t in type_tags(x)} == {",fff", ",ifiiiiffff"}
 
 
+def test_pitch_datagram():
+    d = osc.pitch_datagram(1234, 20.5, 440.25, 0.875)
+    assert len(d) == 44  # 20 address + 8 type tags + 4·4
+    m = OscMessage(d)
+    assert m.address == "/syncviolin/pitch" and type_tags(d) == [",ifff"]
+    assert m.params == [1234, 20.5, 440.25, 0.875]
+    assert [type(v) for v in m.params] == [int, float, float, float]
+    m = OscMessage(osc.pitch_datagram(7, 0.1, 0.0, 0.0625))  # unvoiced: f0 0, the confidence still sent
+    assert m.params == [7, pytest.approx(0.1), 0.0, 0.0625]
+    assert d == osc.encode_message("/syncviolin/pitch", [1234, 20.5, 440.25, 0.875])
+
+
+@pytest.mark.parametrize("profile, n_data", [("frame", 2), ("joints", 4)])
+def test_pitch_comes_after_the_frame_data_before_its_events(receiver, frame_data, profile, n_data):
+    joints, codes, conf = frame_data
+    with OscOutput([receiver.dest], profile=profile) as out:
+        out.send_frame(12, 0.2, joints, codes, conf, onset=True, pitch=(587.5, 0.75))
+        grams = receiver.take(n_data + 4)
+    addrs = [[m.address for m in messages(g)] for g in grams]
+    assert addrs[n_data - 1][-1] == "/syncviolin/playing"  # frame: its own message; joints: the last bundle's
+    assert addrs[n_data:] == [["/syncviolin/pitch"], ["/syncviolin/event/bow"], ["/syncviolin/event/string"],
+                              ["/syncviolin/event/note"]]
+    assert not OscBundle.dgram_is_bundle(grams[n_data])  # a plain message in both profiles
+    assert OscMessage(grams[n_data]).params == [12, pytest.approx(0.2), 587.5, 0.75]
+
+
 @pytest.mark.parametrize("preset", ["zup", "unity", "unreal"])
 def test_coordinate_presets(frame_data, preset):
     joints, codes, conf = frame_data
@@ -182,7 +208,8 @@ def test_coordinate_presets(frame_data, preset):
 
 def test_only_i_f_s_type_tags_and_the_size_limit_everywhere(frame_data):
     joints, codes, conf = frame_data
-    grams = [osc.status_datagram(59.9, 1.5, 4.0, 3), osc.note_datagram(5, 0.1)]
+    grams = [osc.status_datagram(59.9, 1.5, 4.0, 3), osc.note_datagram(5, 0.1),
+             osc.pitch_datagram(5, 0.1, 440.0, 0.5)]
     grams += osc.event_datagrams(None, [0, 3, 0, 0], 5, 0.1)
     for profile in osc.PROFILES:
         grams += osc.datagrams_for_frame(5, 0.1, joints, codes, conf, profile=profile)
@@ -303,19 +330,22 @@ def test_python_osc_server_dispatches_every_kind(frame_data):
     port = server.server_address[1]
     try:
         with OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="joints", coords="unity") as out:
-            out.send_frame(42, 0.7, joints, codes, conf)
+            out.send_frame(42, 0.7, joints, codes, conf, pitch=(659.25, 0.9375))
             out.send_note_onset(42, 0.7)
             out.send_status(60.0, 1.0, 2.0, 0)
-        for _ in range(4 + 2 + 2):
+        for _ in range(4 + 1 + 2 + 2):
             server.handle_request()
     finally:
         server.server_close()
     addrs = [a for a, _ in got]
     assert addrs[:75] == [f"/syncviolin/joint/{n}" for n in NAMES]
-    assert addrs[75:] == ["/syncviolin/playing", "/syncviolin/event/bow", "/syncviolin/event/string",
-                          "/syncviolin/event/note", "/syncviolin/status"]
+    assert addrs[75:] == ["/syncviolin/playing", "/syncviolin/pitch", "/syncviolin/event/bow",
+                          "/syncviolin/event/string", "/syncviolin/event/note", "/syncviolin/status"]
     np.testing.assert_allclose([v for _, v in got[:75]], joints[:, [0, 2, 1]], rtol=1e-7)
     assert got[75][1][:6] == [42, pytest.approx(0.7), 1, 2, 3, 4]
+    pitch = got[76][1]  # i f f f: frame, time, f0 Hz, confidence
+    assert pitch == [42, pytest.approx(0.7), 659.25, 0.9375]
+    assert [type(v) for v in pitch] == [int, float, float, float]
 
 
 # ---------------------------------------------------------------- destinations and errors
@@ -455,13 +485,13 @@ def test_liblo_oscdump_reads_every_kind(frame_data):
         out = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="frame", coords="unity")
         # oscdump prints nothing when ready: poke with status until one arrives
         reader.until(lambda s: "/syncviolin/status" in s, poke=lambda: out.send_status(1.0, 0.0, 0.0, 0))
-        out.send_frame(77, 1.25, joints, codes, conf)
+        out.send_frame(77, 1.25, joints, codes, conf, pitch=(440.0, 0.875))
         out.send_note_onset(77, 1.25)
         out.send_status(59.5, 1.5, 3.25, 2)
         out2 = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="joints")
-        out2.send_frame(78, 1.5, joints, codes, conf)
+        out2.send_frame(78, 1.5, joints, codes, conf, pitch=(0.0, 0.125))
         lines = reader.until(lambda s: "fffi 59.5" in s)
-        lines += reader.until(lambda s: "/syncviolin/playing" in s and " 78 " in s)
+        lines += reader.until(lambda s: "/syncviolin/pitch" in s and " 78 " in s)
         out.close()
         out2.close()
     finally:
@@ -475,6 +505,8 @@ def test_liblo_oscdump_reads_every_kind(frame_data):
     np.testing.assert_allclose(np.array(vals[2:], float).reshape(75, 3), joints[:, [0, 2, 1]], atol=1e-6)
     assert rows["/syncviolin/playing"][0] == ("ifiiiiffff", ["77", "1.250000", "1", "2", "3", "4",
                                                              "0.500000", "0.250000", "0.750000", "1.000000"])
+    assert rows["/syncviolin/pitch"] == [("ifff", ["77", "1.250000", "440.000000", "0.875000"]),
+                                         ("ifff", ["78", "1.500000", "0.000000", "0.125000"])]  # unvoiced
     assert rows["/syncviolin/event/bow"][0] == ("ifs", ["77", "1.250000", '"down"'])
     assert rows["/syncviolin/event/string"][0] == ("ifs", ["77", "1.250000", '"D"'])
     assert rows["/syncviolin/event/note"] == [("if", ["77", "1.250000"])]
@@ -486,8 +518,10 @@ def test_liblo_oscdump_reads_every_kind(frame_data):
     assert rows["/syncviolin/playing"][1][1][:2] == ["78", "1.500000"]
 
 
-def run_pd(args: list[str], port: int, frame_data, cwd: Path | None = None) -> list[str]:
-    """Start pd headless with ``args``, send a frame and events to ``port``, return its syncviolin: lines."""
+def run_pd(args: list[str], port: int, frame_data, cwd: Path | None = None,
+           keep: tuple[str, ...] = ("syncviolin: ",)) -> list[str]:
+    """Start pd headless with ``args``, send a frame and events to ``port``, return its console lines that
+    start with one of ``keep`` (the patch's log: ``syncviolin: ``)."""
     joints, codes, conf = frame_data
     proc = subprocess.Popen(["pd", "-nogui", "-noaudio", "-nomidi", "-stderr", *args], cwd=cwd,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -496,8 +530,8 @@ def run_pd(args: list[str], port: int, frame_data, cwd: Path | None = None) -> l
         out = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="frame")
         first = reader.until(lambda s: s.startswith("syncviolin: status"), timeout=8.0,
                      poke=lambda: out.send_status(1.0, 0.0, 0.0, 0))
-        out.send_frame(321, 5.5, joints, codes, conf)
-        out.send_frame(322, 5.5 + 1 / 64, joints, np.array([0, 3, 0, 12]), conf)
+        out.send_frame(321, 5.5, joints, codes, conf, pitch=(440.0, 0.875))
+        out.send_frame(322, 5.5 + 1 / 64, joints, np.array([0, 3, 0, 12]), conf, pitch=(0.0, 0.125))
         out.send_note_onset(322, 5.5 + 1 / 64)
         out.send_status(59.5, 1.25, 3.5, 2)
         lines = first + reader.until(lambda s: s.startswith("syncviolin: status fps 59.5"))
@@ -505,17 +539,19 @@ def run_pd(args: list[str], port: int, frame_data, cwd: Path | None = None) -> l
     finally:
         stop(proc)
     assert not [s for s in lines if s.startswith("error")], lines  # the patch loads and runs cleanly
-    return [s for s in lines if s.startswith("syncviolin: ")]
+    return [s for s in lines if s.startswith(keep)]
 
 
 PD_EXPECTED = [
     "syncviolin: joints frame 321 time 5.5",
     "syncviolin: playing frame 321 time 5.5 bow 1 string 2 finger 3 position 4 confidence 0.5 0.25 0.75 1",
+    "syncviolin: pitch frame 321 time 5.5 f0 440 confidence 0.875",
     "syncviolin: event bow 321 5.5 down",
     "syncviolin: event string 321 5.5 D",
     "syncviolin: joints frame 322 time 5.51562",
     "syncviolin: playing frame 322 time 5.51562 bow 0 string 3 finger 0 position 12 "
     "confidence 0.5 0.25 0.75 1",
+    "syncviolin: pitch frame 322 time 5.51562 f0 0 confidence 0.125",
     "syncviolin: event bow 322 5.51562 up",
     "syncviolin: event string 322 5.51562 G",
     "syncviolin: event note 322 5.51562",
@@ -527,10 +563,15 @@ PD_EXPECTED = [
 @needs("pd", "puredata-core")
 def test_pure_data_receiver_patch_as_an_abstraction_with_the_port_argument(tmp_path, frame_data):
     port = free_udp_port()
-    main = tmp_path / "main.pd"  # the patch used as an abstraction, port as its argument
-    main.write_text(f"#N canvas 0 50 400 300 12;\n#X obj 20 20 syncviolin_receive {port};\n")
-    lines = run_pd(["-path", str(PD_PATCH.parent), "-open", str(main)], port, frame_data)
-    assert lines[-len(PD_EXPECTED):] == PD_EXPECTED
+    main = tmp_path / "main.pd"  # the patch used as an abstraction, port as its argument; the pitch's send
+    main.write_text(f"#N canvas 0 50 400 300 12;\n#X obj 20 20 syncviolin_receive {port};\n"
+                    "#X obj 20 60 r syncviolin-pitch;\n#X obj 20 90 print pitch-sent;\n#X connect 1 0 2 0;\n")
+    lines = run_pd(["-path", str(PD_PATCH.parent), "-open", str(main)], port, frame_data,
+                   keep=("syncviolin: ", "pitch-sent: "))
+    log = [s for s in lines if s.startswith("syncviolin: ")]
+    assert log[-len(PD_EXPECTED):] == PD_EXPECTED
+    sent = [s for s in lines if s.startswith("pitch-sent: ")]  # [r syncviolin-pitch]: f0, confidence
+    assert sent == ["pitch-sent: 440 0.875", "pitch-sent: 0 0.125"]
 
 
 @pytest.mark.integration

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pythonosc.udp_client import SimpleUDPClient
+from test_receivers import PITCHES
 
 from models import labels as L
 from models import skeleton as S
@@ -73,11 +74,13 @@ def standing_pose() -> np.ndarray:
 POSE = standing_pose()
 CODES = [L.DOWN, L.A, 2, 0]  # down bow, A string, middle finger, 1st position
 CONF = [0.9, 0.8, 0.6, 0.7]
+PITCH = (440.0 * 2 ** (0.12 / 12), 0.93)  # A4, 12 cents sharp; the tracker's confidence
+PITCH_TEXT = "A4 +12 c (0.93)"
 
 
-def frame_msg(index: int, joints: np.ndarray = POSE, onset: bool = False) -> dict:
+def frame_msg(index: int, joints: np.ndarray = POSE, onset: bool = False, pitch=PITCH) -> dict:
     return {"index": index, "time_s": index / 60.0, "joints": joints, "codes": CODES, "confidence": CONF,
-            "onset": onset, "latency_ms": 3.0}
+            "onset": onset, "pitch_hz": pitch[0], "pitch_confidence": pitch[1], "latency_ms": 3.0}
 
 
 @pytest.fixture
@@ -211,11 +214,18 @@ def test_engine_sink_and_non_finite_values(viewer):
         confidence = np.array(CONF, np.float32)
         posteriors: dict = {}
         t_handover = time.perf_counter()
+        pitch_hz, pitch_confidence = np.float32(PITCH[0]), np.float32(PITCH[1])
 
     viewer.sink(Frame())
     st = json.loads(urllib.request.urlopen(viewer.url + "state.json", timeout=5).read())
     f = st["frame"]
     assert f["index"] == 7 and f["onset"] is True and f["codes"] == CODES and 0 <= f["latency_ms"] < 1000
+    assert f["pitch_hz"] == pytest.approx(PITCH[0], rel=1e-6) and f["pitch_confidence"] == pytest.approx(0.93)
+    assert viewer.set_pitch(7, float("nan"), 0.5)  # the newest frame's pitch, replaced; NaN → null
+    st2 = json.loads(urllib.request.urlopen(viewer.url + "state.json", timeout=5).read())
+    assert st2["seq"] == st["seq"] and st2["notes"] == st["notes"]  # not a new frame
+    assert st2["frame"]["pitch_hz"] is None and st2["frame"]["pitch_confidence"] == 0.5
+    assert not viewer.set_pitch(6, 440.0, 1.0)  # not the newest frame: nothing changes
     assert np.allclose(f["joints"], POSE, atol=1e-4)
     bad = POSE.copy()
     bad[3] = np.nan
@@ -240,6 +250,7 @@ def test_the_viewer_as_an_engine_sink(viewer, test_models):
     f = st["frame"]
     assert st["seq"] == 60 and f["index"] == 59 and abs(f["time_s"] - 1.0) < 1e-6
     assert np.array(f["joints"]).shape == (S.N_JOINTS, 3) and len(f["codes"]) == 4
+    assert f["pitch_hz"] == pytest.approx(440.0, rel=2e-3) and 0.5 < f["pitch_confidence"] <= 1  # heard A4
 
 
 def test_port_in_use_is_an_engine_error(viewer):
@@ -270,21 +281,24 @@ def test_osc_listener_publishes_frames(viewer, profile):
     try:
         out = OscOutput([Destination.parse(f"127.0.0.1:{lis.port}")], profile=profile, coords="unreal")
         try:
-            out.send_frame(5, 0.25, POSE, np.array(CODES, np.int8), np.array(CONF))
+            out.send_frame(5, 0.25, POSE, np.array(CODES, np.int8), np.array(CONF), pitch=(587.5, 0.75))
             out.send_status(60.0, 3.5, 8.0, 4)
         finally:
             out.close()
         client = SimpleUDPClient("127.0.0.1", lis.port)
         client.send_message("/syncviolin/event/note", [6, 0.3])
         client.send_message("/syncviolin/joints", [1, 2.0])  # malformed: counted, not raised
+        client.send_message("/syncviolin/pitch", [5, 0.25])  # malformed too
         t_end = time.monotonic() + 3
-        while (lis.published < 1 or lis.malformed < 1 or viewer.encoded()[1].count(b'"dropped":4') == 0) \
+        while (lis.published < 1 or lis.malformed < 2 or viewer.encoded()[1].count(b'"dropped":4') == 0) \
                 and time.monotonic() < t_end:
             time.sleep(0.02)
         st = json.loads(viewer.encoded()[1])
         f = st["frame"]
-        assert lis.published == 1 and lis.malformed == 1
+        assert lis.published == 1 and lis.malformed == 2
         assert f["index"] == 5 and f["time_s"] == 0.25 and f["codes"] == CODES
+        # the pitch came after the frame (its playing message): put into that frame, not a new one
+        assert st["seq"] == 1 and f["pitch_hz"] == 587.5 and f["pitch_confidence"] == 0.75
         assert np.allclose(f["confidence"], CONF, atol=1e-6)
         assert np.allclose(f["joints"], POSE, atol=1e-4)  # back in the native frame
         assert st["status"] == {"fps": 60.0, "p50_ms": 3.5, "p99_ms": 8.0, "dropped": 4}
@@ -295,6 +309,13 @@ def test_osc_listener_publishes_frames(viewer, profile):
             time.sleep(0.02)
         f = json.loads(viewer.encoded()[1])["frame"]
         assert f["index"] == 9 and f["onset"] is True and f["codes"] == [0, 0, 0, 0]
+        assert f["pitch_hz"] == 587.5  # the last pitch heard, until frame 9's own comes
+        client.send_message("/syncviolin/pitch", [9, 0.5, 0.0, 0.125])  # unvoiced
+        while json.loads(viewer.encoded()[1])["frame"]["pitch_hz"] != 0.0 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        st = json.loads(viewer.encoded()[1])
+        assert st["frame"]["pitch_hz"] == 0.0 and st["frame"]["pitch_confidence"] == 0.125
+        assert st["frame"]["index"] == 9 and st["seq"] == 2
     finally:
         lis.close()
 
@@ -489,7 +510,7 @@ def project(cam: dict, p: np.ndarray, w: int, h: int) -> tuple[float, float]:
 @pytest.mark.integration
 def test_page_draws_the_skeleton_in_a_real_browser(viewer):
     browser = DevTools()
-    stop = threading.Event()
+    stop, unvoiced = threading.Event(), threading.Event()
     try:
         browser.call("Page.navigate", url=viewer.url)
         browser.wait_for("window.syncviolinView && document.readyState === 'complete'")
@@ -503,7 +524,8 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         def pump():
             i = 0
             while not stop.is_set():
-                viewer.publish(frame_msg(1000 + i, onset=i % 20 == 10))  # a note every third of a second
+                pitch = (0.0, 0.2) if unvoiced.is_set() else PITCH
+                viewer.publish(frame_msg(1000 + i, onset=i % 20 == 10, pitch=pitch))  # a note every 1/3 s
                 if i % 30 == 0:
                     viewer.set_status(60.0, 3.2, 6.8, 1)
                 i += 1
@@ -519,10 +541,19 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         assert (w, h) == (1000, 700)
         text = {k: browser.eval(f"document.getElementById('{k}').textContent")
                 for k in ("v-bow", "v-string", "v-finger", "v-position", "s-fps", "s-latency", "s-dropped",
-                          "conn", "s-frame")}
+                          "conn", "s-frame", "s-pitch")}
         assert text["v-bow"].endswith("down") and text["v-string"] == "A" and text["v-finger"] == "middle"
         assert text["v-position"] == "1st" and text["s-fps"] == "60.0" and text["s-dropped"] == "1"
         assert text["s-latency"] == "3.2 / 6.8 ms" and text["conn"] == "live" and int(text["s-frame"]) > 1000
+        assert text["s-pitch"] == PITCH_TEXT
+        rows = browser.eval("['s-pitch', 's-fps'].map((k) => "
+                            "document.getElementById(k).getBoundingClientRect().height)")
+        assert rows[0] == rows[1], rows  # one line, as the other readouts
+        # the page's wording of other pitches: the receivers' reference (tests/test_receivers.py)
+        words = browser.eval(f"{[f for f, _ in PITCHES]}.map((f) => syncviolinView.pitchText(f, 0.5))")
+        assert words == [w if f == 0 else f"{w} (0.50)" for f, w in PITCHES]
+        assert browser.eval("syncviolinView.pitchText(NaN, 1) + syncviolinView.pitchText(440, null)") == \
+            "—A4 +0 c"
         bar = browser.eval("document.getElementById('c-string').getBoundingClientRect().width / "
                            "document.getElementById('c-string').parentElement.getBoundingClientRect().width")
         assert abs(bar - CONF[1]) < 0.02
@@ -531,6 +562,8 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         assert n_notes >= 1  # the server counted the onsets; the page shows the count
         browser.wait_for("document.getElementById('note-flash').className === 'flash on'")  # and lights
         browser.wait_for(f"Number(document.getElementById('s-notes-n').textContent) > {n_notes}")
+        unvoiced.set()  # the player stops: the readout says so
+        browser.wait_for("document.getElementById('s-pitch').textContent === '—'")
 
         m = bone_mask(img)
         n = int(m.sum())

@@ -8,6 +8,10 @@ Understood (python-osc's UDP server, bundles included; handled one datagram at a
   is published when the next joints message arrives);
 - profile ``joints``: ``/syncviolin/joint/<name> f f f`` per joint, then ``/syncviolin/playing`` —
   published with the playing message;
+- ``/syncviolin/pitch i f f f`` (frame, time, heard f0 Hz — 0 when unvoiced —, confidence), sent after
+  the frame's other data: put into the published frame of that number (``pitch_hz``,
+  ``pitch_confidence``; :meth:`ViewerServer.set_pitch`); a frame is published with the last pitch heard
+  until its own arrives (none before the first: ``null``);
 - ``/syncviolin/event/note i f`` — the next published frame carries ``onset: true``;
 - ``/syncviolin/status f f f i`` — fps, latency p50 ms, latency p99 ms, dropped frames.
 
@@ -29,7 +33,7 @@ from models.labels import HEADS
 from models.skeleton import COORD_PRESETS, INDEX, N_JOINTS, native_coords
 
 from ..errors import EngineError
-from ..osc import ADDR_EVENT, ADDR_JOINT, ADDR_JOINTS, ADDR_PLAYING, ADDR_STATUS
+from ..osc import ADDR_EVENT, ADDR_JOINT, ADDR_JOINTS, ADDR_PITCH, ADDR_PLAYING, ADDR_STATUS
 from ..osc import ADDR_EVENT_NOTE as ADDR_NOTE
 from .server import ViewerServer
 
@@ -62,6 +66,7 @@ class OscListener:
         self._last_joints: np.ndarray | None = None
         self._per_joint = np.full((N_JOINTS, 3), np.nan)  # the joints profile, filled joint by joint
         self._onset = False
+        self._pitch: dict = {"pitch_hz": None, "pitch_confidence": None}  # the last heard
         self.received = 0
         self.published = 0
         self.ignored = 0
@@ -113,6 +118,8 @@ class OscListener:
                 self._joints(args)
             elif address == ADDR_PLAYING:
                 self._playing(args)
+            elif address == ADDR_PITCH:
+                self._pitch_msg(args)
             elif address.startswith(ADDR_JOINT):
                 self._joint(address[len(ADDR_JOINT):], args)
             elif address == ADDR_STATUS:
@@ -160,10 +167,18 @@ class OscListener:
             frame = {"index": index, "time_s": time_s, "joints": self._last_joints}
         self._publish(frame, playing)
 
+    def _pitch_msg(self, args: tuple) -> None:
+        if len(args) != 4:
+            raise ValueError(f"expected frame, time, f0 and confidence, got {len(args)} arguments")
+        index, f0, conf = int(args[0]), float(args[2]), float(args[3])
+        self._pitch = {"pitch_hz": f0 if math.isfinite(f0) else None,
+                       "pitch_confidence": conf if math.isfinite(conf) else None}
+        self.viewer.set_pitch(index, f0, conf)
+
     def _publish(self, frame: dict, playing: dict | None) -> None:
         if playing is None:
             playing = {"codes": None, "confidence": None}
-        self.viewer.publish({**frame, **playing, "onset": self._onset})
+        self.viewer.publish({**frame, **playing, **self._pitch, "onset": self._onset})
         self._onset = False
         self.published += 1
         if frame["joints"] is not None:

@@ -22,6 +22,7 @@ An event's JSON::
                                       # skips frames: it flashes when this grows)
      "frame": {"index": 811, "time_s": 13.52, "joints": [[x, y, z] × 75],  # metres, native frame
                "codes": [bow, string, finger, position], "confidence": [c × 4], "onset": false,
+               "pitch_hz": 440.2, "pitch_confidence": 0.93,  # heard f0 (0: unvoiced; null: none heard)
                "latency_ms": 3.1} | null,
      "status": {"fps": 60.0, "p50_ms": 3.0, "p99_ms": 6.2, "dropped": 0} | null}
 """
@@ -176,6 +177,7 @@ class ViewerServer:
 
         Keys the page reads: ``index`` (int), ``time_s`` (media time, s), ``joints`` (75 × 3, metres,
         native frame), ``codes`` (4 ints, DESIGN.md §4), ``confidence`` (4 floats 0…1), ``onset`` (bool),
+        ``pitch_hz`` (the heard f0, 0: unvoiced) and ``pitch_confidence`` (0…1) (optional: none shown),
         ``latency_ms`` (optional). The dict is kept, not copied: do not change it afterwards.
         """
         with self._cond:
@@ -192,8 +194,22 @@ class ViewerServer:
             "joints": np.array(frame.joints, dtype=np.float32),  # (75, 3) m, a copy
             "codes": [int(c) for c in frame.codes], "confidence": [float(c) for c in frame.confidence],
             "onset": bool(frame.onset),
+            "pitch_hz": _finite(frame.pitch_hz), "pitch_confidence": _finite(frame.pitch_confidence),
             "latency_ms": 1000.0 * (time.perf_counter() - float(frame.t_handover)),
         })
+
+    def set_pitch(self, index: int, f0_hz: float, confidence: float) -> bool:
+        """The heard pitch of frame ``index`` (``/syncviolin/pitch``, which comes after the frame's other
+        messages): put into the newest frame if it is that frame (a new dict; the frame count and the notes
+        stay). Returns whether it was."""
+        with self._cond:
+            frame = self._frame
+            if not isinstance(frame, dict) or frame.get("index") != int(index):
+                return False
+            self._frame = {**frame, "pitch_hz": _finite(f0_hz), "pitch_confidence": _finite(confidence)}
+            self._version += 1
+            self._cond.notify_all()
+        return True
 
     def set_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int) -> None:
         """The engine's status as sent (frames/s, end-to-end latency p50/p99 in ms, dropped frames)."""

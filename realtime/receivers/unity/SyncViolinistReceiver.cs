@@ -9,10 +9,12 @@
 //
 // It listens on `port` for /syncviolin/joints (i f f×225: frame, media time, x y z of the
 // 75 joints in metres, Unity axes: y up, z forward) and /syncviolin/playing (i f i i i i
-// f f f f: frame, time, bow, string, finger, position codes, confidences). Joints drive the
-// Transforms in `joints` (leave empty to create small spheres), bones are drawn with one
-// LineRenderer each. OscJack calls back on its own thread; values are copied under a lock
-// and applied in Update().
+// f f f f: frame, time, bow, string, finger, position codes, confidences) and
+// /syncviolin/pitch (i f f f: frame, time, the heard f0 in Hz, 0 when unvoiced, the pitch
+// tracker's confidence 0..1; shown as pitchHz, pitchConfidence and pitchNote, e.g. "A4 +12 c").
+// Joints drive the Transforms in `joints` (leave empty to create small spheres), bones are
+// drawn with one LineRenderer each. OscJack calls back on its own thread; values are copied
+// under a lock and applied in Update().
 using System;
 using UnityEngine;
 using OscJack;
@@ -33,10 +35,16 @@ public class SyncViolinistReceiver : MonoBehaviour
     public int finger = 5, position = 12;
     public float[] confidence = new float[4];
 
+    [Header("Heard pitch (read only)")]
+    public float pitchHz;          // the heard f0 in Hz, 0 when unvoiced
+    public float pitchConfidence;  // the pitch tracker's confidence 0..1
+    public string pitchNote = "—"; // NoteName(pitchHz): nearest note and cents, "—" when unvoiced
+
     public static readonly string[] JointNames = { "pelvis", "spine_lower", "spine_middle", "spine_upper", "chest", "neck_base", "neck", "head", "head_top", "r_collar", "r_shoulder", "r_elbow", "r_wrist", "r_thumb_cmc", "r_thumb_mcp", "r_thumb_ip", "r_thumb_tip", "r_index_carpal", "r_index_mcp", "r_index_pip", "r_index_dip", "r_index_tip", "r_middle_carpal", "r_middle_mcp", "r_middle_pip", "r_middle_dip", "r_middle_tip", "r_ring_carpal", "r_ring_mcp", "r_ring_pip", "r_ring_dip", "r_ring_tip", "r_pinky_mcp", "r_pinky_pip", "r_pinky_dip", "r_pinky_tip", "l_collar", "l_shoulder", "l_elbow", "l_wrist", "l_thumb_cmc", "l_thumb_mcp", "l_thumb_ip", "l_thumb_tip", "l_index_carpal", "l_index_mcp", "l_index_pip", "l_index_dip", "l_index_tip", "l_middle_carpal", "l_middle_mcp", "l_middle_pip", "l_middle_dip", "l_middle_tip", "l_ring_carpal", "l_ring_mcp", "l_ring_pip", "l_ring_dip", "l_ring_tip", "l_pinky_mcp", "l_pinky_pip", "l_pinky_dip", "l_pinky_tip", "r_hip", "r_knee", "r_ankle", "r_heel", "r_ball", "r_toe", "l_hip", "l_knee", "l_ankle", "l_heel", "l_ball", "l_toe" };
     public static readonly int[] Parents = { -1, 0, 1, 2, 3, 4, 5, 6, 7, 4, 9, 10, 11, 12, 13, 14, 15, 12, 17, 18, 19, 20, 12, 22, 23, 24, 25, 12, 27, 28, 29, 30, 12, 32, 33, 34, 4, 36, 37, 38, 39, 40, 41, 42, 39, 44, 45, 46, 47, 39, 49, 50, 51, 52, 39, 54, 55, 56, 57, 39, 59, 60, 61, 0, 63, 64, 65, 65, 67, 0, 69, 70, 71, 71, 73 };
     static readonly string[] Bows = { "up", "down", "none" };
     static readonly string[] Strings = { "E", "A", "D", "G", "none" };
+    static readonly string[] NoteNames = { "C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B" };
 
     OscServer _server;
     readonly object _lock = new object();
@@ -44,7 +52,8 @@ public class SyncViolinistReceiver : MonoBehaviour
     readonly int[] _codes = { 2, 4, 5, 12 };
     readonly float[] _conf = new float[4];
     int _frame, _newFrames;
-    float _time;
+    float _time, _pitchHz, _pitchConf;
+    bool _newPitch;
     LineRenderer[] _bones;
 
     void Start()
@@ -74,6 +83,19 @@ public class SyncViolinistReceiver : MonoBehaviour
         _server = new OscServer(port);
         _server.MessageDispatcher.AddCallback("/syncviolin/joints", OnJoints);
         _server.MessageDispatcher.AddCallback("/syncviolin/playing", OnPlaying);
+        _server.MessageDispatcher.AddCallback("/syncviolin/pitch", OnPitch);
+    }
+
+    // The nearest equal-tempered note to `hz` (A4 = `a4` Hz) and the offset in cents, e.g.
+    // NoteName(443.1f) == "A4 +12 c"; "—" when unvoiced (0 Hz).
+    public static string NoteName(float hz, float a4 = 440f)
+    {
+        if (!(hz > 0f) || float.IsInfinity(hz)) return "—";
+        double midi = 69.0 + 12.0 * Math.Log(hz / a4, 2.0);
+        int n = (int)Math.Round(midi);
+        int cents = (int)Math.Round(100.0 * (midi - n));
+        int octave = (int)Math.Floor(n / 12.0) - 1;
+        return NoteNames[((n % 12) + 12) % 12] + octave + (cents < 0 ? " -" : " +") + Math.Abs(cents) + " c";
     }
 
     void OnJoints(string address, OscDataHandle data)
@@ -98,10 +120,28 @@ public class SyncViolinistReceiver : MonoBehaviour
         }
     }
 
+    // /syncviolin/pitch i f f f comes after the frame's joints and playing state
+    void OnPitch(string address, OscDataHandle data)
+    {
+        lock (_lock)
+        {
+            _pitchHz = data.GetElementAsFloat(2);
+            _pitchConf = data.GetElementAsFloat(3);
+            _newPitch = true;
+        }
+    }
+
     void Update()
     {
         lock (_lock)
         {
+            if (_newPitch)
+            {
+                _newPitch = false;
+                pitchHz = _pitchHz;
+                pitchConfidence = _pitchConf;
+                pitchNote = NoteName(_pitchHz);
+            }
             if (_newFrames == 0) return;
             _newFrames = 0;
             frame = _frame;

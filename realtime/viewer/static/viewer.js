@@ -1,9 +1,10 @@
 // syncviolin view: the streamed violinist drawn live with a canvas-2D perspective renderer.
 //
 // Data: /skeleton.json (joint names, parents, label classes) once, then /events (Server-Sent Events),
-// each event {seq, frame: {index, time_s, joints[75][3], codes[4], confidence[4], onset, latency_ms},
-// status: {fps, p50_ms, p99_ms, dropped}}. Joints are metres in the native frame: z up, x to the
-// performer's right, y forward (towards the audience), origin on the floor between the feet.
+// each event {seq, frame: {index, time_s, joints[75][3], codes[4], confidence[4], onset, pitch_hz,
+// pitch_confidence, latency_ms}, status: {fps, p50_ms, p99_ms, dropped}}. Joints are metres in the
+// native frame: z up, x to the performer's right, y forward (towards the audience), origin on the floor
+// between the feet. pitch_hz is the heard f0 (0: unvoiced; null or absent: none heard).
 // The violin and the bow are estimated here from the joints (see estimateInstrument).
 "use strict";
 
@@ -62,7 +63,8 @@
   let lastNotes = -1, noteAt = -Infinity;  // the server's count of onsets; when it last grew
   const cam = { ...HOME, tx: 0, ty: 0.05, tz: 0.86 };
   // for scripts and checks: events and new frames received, waiting, a live pose drawn, the camera
-  const view = { frames: 0, events: 0, waiting: true, drawn: false, camera: null };
+  // and pitchText, the pitch readout's wording
+  const view = { frames: 0, events: 0, waiting: true, drawn: false, camera: null, pitchText: null };
   window.syncviolinView = view;
 
   // ------------------------------------------------------------------ vectors
@@ -268,6 +270,19 @@
     return name;
   }
   const fmt = (x, d = 1) => (Number.isFinite(x) ? x.toFixed(d) : "—");
+  // The heard pitch as the nearest equal-tempered note (A4 = 440 Hz), its offset in cents and the
+  // tracker's confidence: "A4 +12 c (0.93)"; "—" when unvoiced (f0 0) or not sent.
+  const NOTE_NAMES = ["C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B"];
+  function pitchText(hz, conf) {
+    if (!Number.isFinite(hz) || hz <= 0) return "—";
+    const midi = 69 + 12 * Math.log2(hz / 440);
+    const n = Math.round(midi);
+    const cents = Math.round(100 * (midi - n)) || 0;  // no "-0"
+    const name = NOTE_NAMES[((n % 12) + 12) % 12] + (Math.floor(n / 12) - 1);
+    const text = `${name} ${cents < 0 ? "-" : "+"}${Math.abs(cents)} c`;
+    return Number.isFinite(conf) ? `${text} (${conf.toFixed(2)})` : text;
+  }
+  view.pitchText = pitchText;
   function mediaTime(t) {
     if (!Number.isFinite(t)) return "—";
     const m = Math.floor(t / 60), s = t - 60 * m;
@@ -298,6 +313,7 @@
     });
     setText("s-frame", f && Number.isFinite(f.index) ? String(f.index) : "—");
     setText("s-time", f ? mediaTime(f.time_s) : "—");
+    setText("s-pitch", f ? pitchText(f.pitch_hz, f.pitch_confidence) : "—");
     if (st && (Number.isFinite(st.p50_ms) || Number.isFinite(st.p99_ms))) {
       setText("s-latency", `${fmt(st.p50_ms, 1)} / ${fmt(st.p99_ms, 1)} ms`);
     } else if (f && Number.isFinite(f.latency_ms)) {
