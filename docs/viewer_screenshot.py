@@ -1,4 +1,4 @@
-"""The README's viewer picture: the demo replayed through the engine with ``--view``, shot in headless Chromium.
+"""The README's viewer picture: the demo replayed through the engine with ``--view``, shot in Chromium.
 
     .venv/bin/python docs/viewer_screenshot.py [--out docs/images/viewer.png] [--at 12]
 
