@@ -138,12 +138,16 @@ class PitchStream:
 
     def estimate(self, x: np.ndarray) -> tuple[float, float]:
         """(f0 Hz or 0, confidence) of the last :attr:`window` samples of ``x`` (at least :attr:`span`)."""
+        f0, conf = self.estimate_raw(x)
+        return (f0 if conf >= self.cfg.voiced else 0.0), conf
+
+    def estimate_raw(self, x: np.ndarray) -> tuple[float, float]:
+        """(the period's f0 Hz, confidence) whatever the voicing (0 Hz only for silence): for evaluation."""
         lag, dmin = _yin(np.ascontiguousarray(x[-self.span:], dtype=np.float32), self.window, self.tau_min,
                          self.tau_max, self.cfg.threshold, self.cfg.silence_peak)
         if lag <= 0.0:
             return 0.0, 0.0
-        conf = max(0.0, 1.0 - dmin)
-        return (self.sample_rate / lag if conf >= self.cfg.voiced else 0.0), conf
+        return self.sample_rate / lag, max(0.0, 1.0 - dmin)
 
     def push(self, samples: np.ndarray) -> list[tuple[float, float]]:
         x = np.asarray(samples, dtype=np.float32).ravel()
