@@ -306,3 +306,78 @@ def test_mixed_without_real_data_keeps_the_old_pool():
     pool = B.sound_pool("mixed")
     assert not any(s.startswith("sampler:") for s in pool) and "builtin:warm" in pool
     assert B.sound_weights(pool, 0.5) is None
+
+
+# --- the held-out-timbre test set ---------------------------------------------------------------------------
+HELD_OUT_NOTES = {"synth_G_58.flac", "synth_D_65.flac", "synth_A_72.flac", "synth_E_80.flac"}  # every-3
+
+
+@pytest.fixture(scope="session")
+def built_held_out(real_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds_held_out")
+    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--held-out-timbre", "--real",
+                 str(real_dir), "--room-holdout", "room_00,room_01", "--seed", "7", "--jobs", "1"])
+    assert rc == 0
+    return out
+
+
+def test_held_out_timbre_build_is_the_test_split_from_held_out_notes_in_held_out_rooms(built_held_out,
+                                                                                       built_real):
+    summary = json.loads((built_held_out / "summary.json").read_text())
+    assert summary["held_out_timbre"] is True and summary["only_split"] == "test"
+    assert {p.parent.name for p in _files(built_held_out)} == {"test"}
+    # the same pieces and takes as the test split of the default build (same sources, seed and sounds)
+    default_test = sorted(p.name for p in (built_real / "test").glob("*.npz"))
+    assert sorted(p.name for p in _files(built_held_out)) == default_test
+    assert summary["splits"]["test"]["performances"] == len(default_test) == summary["performances"]
+    au = summary["audio"]
+    assert au["sampler"]["notes_played"] == "held-out" and set(au["sampler"]["held_out"]) == HELD_OUT_NOTES
+    assert set(au["sampler"]["files_played"]) <= HELD_OUT_NOTES and au["sampler"]["files_played"]
+    assert au["rooms"]["kind"] == "held-out" and au["rooms"]["held_out"] == ["room_00", "room_01"]
+    assert set(au["rooms"]["used"]) <= {"room_00", "room_01"}
+    col = list(B.NOTE_COLUMNS)
+    for f in _files(built_held_out):
+        with np.load(f) as z, np.load(built_real / "test" / f.name) as d:
+            assert int(z["seed"]) == int(d["seed"]) and str(z["performer"]) == str(d["performer"])
+            assert np.array_equal(z["labels"], d["labels"]) and np.array_equal(z["notes"], d["notes"])
+            assert str(z["sound"]).startswith("sampler:")
+            assert set(z["sampler_files"].tolist()) <= HELD_OUT_NOTES
+            for name, n in zip(z["note_samples"], z["notes"], strict=True):
+                if n[col.index("bow")] != -1:
+                    assert name in HELD_OUT_NOTES
+                    code = {"G": L.G, "D": L.D, "A": L.A, "E": L.E}[str(name).split("_")[1]]
+                    assert code == n[col.index("string")]
+            aug = json.loads(str(z["augment"]))
+            assert str(z["room"]) in ("room_00", "room_01") and aug["room"]["name"] == str(z["room"])
+            assert aug["mic"] and aug["noise"] is not None  # the usual microphone and noise
+
+
+def test_a_held_out_room_pool_serves_every_take():
+    pieces = [B.PieceRef(f"ytvf:p{i}", "ytvf", (f"p{i}.csv",)) for i in range(40)]
+    splits = B.assign_splits(pieces, 0)
+    args = dict(takes=1, seed=0, fps=60, out="o", rooms=(("r0", "r1"), ()))
+    jobs = B.make_jobs(pieces, splits, ["a", "b", "c"], ["sampler:iowa", "sampler:iowa-raw"], **args)
+    test = [j for j in jobs if j.split == "test"]
+    assert test and {j.room for j in jobs} <= {"r0", "r1"}  # (held-out rooms only: every split draws them)
+    assert len({j.piece.key for j in test}) == sum(v == "test" for v in splits.values())
+
+
+def test_held_out_options_are_clear_errors_before_any_work(tmp_path, capsys, real_dir):
+    base = ["--ytvf", str(FIXTURES / "ytvf"), "--out", str(tmp_path / "o"), "--real", str(real_dir)]
+    assert B.main([*base, "--renderer", "sampler", "--sampler-notes", "held-out"]) == 2
+    assert "--only-split test" in capsys.readouterr().err
+    assert B.main([*base, "--renderer", "mixed", "--sampler-notes", "held-out", "--only-split", "test"]) == 2
+    assert "--renderer sampler" in capsys.readouterr().err
+    assert B.main([*base, "--renderer", "builtin", "--rooms", "held-out"]) == 2
+    assert "--only-split test" in capsys.readouterr().err
+    assert B.main([*base, "--held-out-timbre", "--room-holdout", "none"]) == 2
+    assert "holds no room out" in capsys.readouterr().err
+    assert B.main([*base, "--held-out-timbre", "--sampler-holdout", "none"]) == 2
+    assert "holds no note out" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        B.main([*base, "--held-out-timbre", "--renderer", "builtin"])
+    assert "--held-out-timbre means --renderer sampler" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(tmp_path / "o"), "--held-out-timbre"])
+    assert "--real DIR" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

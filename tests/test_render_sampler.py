@@ -306,6 +306,39 @@ def test_held_out_notes_are_never_loaded_or_played(lib_dir) -> None:
     assert info["held_out"] == list(lib.held_out)
 
 
+def test_held_out_library_plays_only_the_held_out_notes(lib_dir, monkeypatch) -> None:
+    """The held-out-timbre test set's library: only the held-out files are loaded and played, each note still
+    from its own string; the kept files are never read."""
+    lib = S.SampleLibrary(lib_dir, play="held-out")
+    held = tuple(sorted(f"synth_{s}_{p[1]}.flac" for s, p in LIB_NOTES.items()))
+    assert lib.held_out == held and lib.files == list(held) and lib.play == "held-out"
+    import soundfile as sf_mod
+
+    read: list[str] = []
+    real_read = sf_mod.read
+
+    def reading(path, *a, **k):
+        read.append(Path(path).name)
+        return real_read(path, *a, **k)
+
+    monkeypatch.setattr(sf_mod, "read", reading)
+    assert set(lib.prepared(S.WORK_SR)) == set(held)
+    assert sorted(read) == list(held)  # the kept recordings were never opened
+    ns = [note(m, 0.1 + 0.3 * i, 0.35 + 0.3 * i, string=S.STRING_CODES[s])
+          for i, (s, m) in enumerate((s, m) for s, ps in LIB_NOTES.items() for m in range(ps[0], ps[-1] + 1))]
+    info: dict = {}
+    render(perf(ns, 0.3 * len(ns) + 0.5), "sampler:iowa", library=lib, info=info)
+    assert set(info["note_files"]) == set(held) and info["notes_played"] == "held-out"
+    assert [string_of(f) for f in info["note_files"]] == [n.string for n in ns]
+    kept = S.load_library(str(lib_dir), held)  # the default side: the complement
+    assert set(kept.files) == {n.file for n in kept.notes_all} - set(held) and kept.play == "kept"
+    assert S.load_library(str(lib_dir), held, "held-out").files == list(held)
+    with pytest.raises(RenderError, match="plays one of"):
+        S.SampleLibrary(lib_dir, play="all")
+    with pytest.raises(RenderError, match="no held-out note"):
+        S.SampleLibrary(lib_dir, holdout="none", play="held-out")
+
+
 def test_holdout_specs() -> None:
     groups = {"G": ["g0", "g1", "g2", "g3", "g4"], "D": ["d0", "d1"]}
     assert resolve_holdout("every-3", groups, default_every=3) == ("d1", "g1", "g4")

@@ -4,6 +4,7 @@
         [--fps 60] [--seed S] [--renderer fluidsynth|builtin|sampler|mixed] [--pieces K] [--takes N]
         [--jobs J] [--real DIR] [--sampler-holdout SPEC] [--sampler-share P] [--rooms auto|real|synthetic]
         [--room-holdout SPEC] [--codec-probability P] [--no-mic]
+        [--only-split SPLIT] [--sampler-notes kept|held-out] [--rooms held-out] [--held-out-timbre]
 
 One ``.npz`` per performance under ``OUT/{train,validation,test}/``; the split
 is by piece (all takes and all TNUA annotators of one piece land together),
@@ -22,6 +23,15 @@ string) — and never in a train or validation take: the rooms of ``--room-holdo
 ``--codec-probability`` (default 0.3 where ffmpeg is installed), a lossy mp3/opus round
 trip realigned to the original timing. ``summary.json`` records all of it under
 ``audio``; each file under ``augment``, ``room``, ``sampler_files``, ``note_samples``.
+
+The held-out-timbre test set (``--held-out-timbre``, short for ``--only-split test --renderer sampler
+--sampler-notes held-out --rooms held-out``): the pieces and takes of the test split exactly as a build of
+the same sources and seed splits them (``--only-split`` keeps the other splits' takes out of the plan, so
+each kept take's performer and seed are those it has in a build with the same sound pool), every take
+played by the sampler from the held-out notes only and put through a held-out room only, with the usual
+microphone, noise and codec. Held-out notes or rooms go only into a build that writes the test split alone
+(``--only-split test``), so training audio never holds them. ``summary.json`` then says
+``"held_out_timbre": true``; :mod:`offline_train.evaluation.held_out_timbre` scores a model on it.
 
 Keys of each file (arrays, shapes, units):
 
@@ -76,6 +86,7 @@ HOLDOUT_PERFORMER_INDEX = -1  # the last performer in PERFORMERS is kept out of 
 REAL_NOTES, REAL_ROOMS = "iowa_violin", "rooms"  # folders under --real
 SAMPLER_SHARE = 0.5  # share of takes the sampler plays in --renderer mixed (when --real has the notes)
 HELD_OUT_ROOM_SHARE = 0.5  # share of test takes in a held-out room
+SAMPLER_NOTES_CHOICES = ("kept", "held-out")  # = render.sampler.SAMPLER_NOTES (not imported at start-up)
 SANITY_MAX_SPEED = 8.0  # m/s, reported per file
 SANITY_BONE_TOL = 1e-4  # m
 
@@ -101,10 +112,15 @@ class AudioSettings:
 
     real: str = ""
     sampler_held_out: tuple[str, ...] = ()
-    rooms: str = "synthetic"  # "real" or "synthetic"
+    rooms: str = "synthetic"  # "real", "synthetic" or "held-out" (real rooms, the held-out ones only)
     room_held_out: tuple[str, ...] = ()
     mic: bool = False
     codec_probability: float = 0.0
+    sampler_notes: str = "kept"  # "held-out": the sampler plays the held-out notes only
+
+    @property
+    def real_rooms(self) -> bool:
+        return self.rooms in ("real", "held-out")
 
     @property
     def notes_dir(self) -> Path:
@@ -320,7 +336,7 @@ def build_one(job: Job) -> dict:
             perf = interpret(piece, seed=job.seed)
         library = None
         if job.sound.startswith(SAMPLER_PREFIX):
-            library = load_library(str(settings.notes_dir), settings.sampler_held_out)
+            library = load_library(str(settings.notes_dir), settings.sampler_held_out, settings.sampler_notes)
         render_info: dict = {}
         audio = render(perf, job.sound, sr=F.SAMPLE_RATE, library=library, info=render_info)
         rng = np.random.default_rng(job.seed)
@@ -448,15 +464,17 @@ def audio_summary(rows: list[dict], settings: AudioSettings, args: argparse.Name
         sampler_takes = [r for r in ok if r["sound"].startswith(SAMPLER_PREFIX)]
         out["sampler"] = {
             "notes": str(settings.notes_dir), "holdout": args.sampler_holdout,
-            "held_out": list(settings.sampler_held_out), "takes": len(sampler_takes),
+            "held_out": list(settings.sampler_held_out), "notes_played": settings.sampler_notes,
+            "takes": len(sampler_takes),
             "files_played": sorted({f for r in sampler_takes for f in r.get("sampler_files", [])}),
         }
-    if settings.rooms == "real":
+    if settings.real_rooms:
         from .render.augment import load_room_library
 
         lib = load_room_library(str(settings.rooms_dir), settings.room_held_out)
         out["rooms"].update(folder=str(settings.rooms_dir), holdout=args.room_holdout,
-                            held_out=list(lib.held_out), train=list(lib.train))
+                            held_out=list(lib.held_out), train=list(lib.train),
+                            used=sorted({r["room"] for r in ok if r["room"]}))
     return out
 
 
@@ -476,18 +494,34 @@ def resolve_audio(a: argparse.Namespace) -> AudioSettings:
             held_notes = resolve_sampler_holdout(real / REAL_NOTES, a.sampler_holdout)
         except RenderError as e:
             raise BuildError(f"--sampler-holdout {a.sampler_holdout}: {e}") from e
+    if a.sampler_notes == "held-out":
+        if a.renderer != "sampler":
+            raise BuildError("--sampler-notes held-out makes a test set of the sampler alone: pass "
+                             f"--renderer sampler (got --renderer {a.renderer})")
+        if a.only_split != "test":
+            raise BuildError("--sampler-notes held-out writes the held-out notes into the takes: only into "
+                             "the test split (pass --only-split test), so that no training take holds them")
+        if not held_notes:
+            raise BuildError(f"--sampler-notes held-out: --sampler-holdout {a.sampler_holdout} holds no "
+                             "note out")
     has_rooms = real is not None and (real / REAL_ROOMS).is_dir()
     rooms = {"auto": "real" if has_rooms else "synthetic"}.get(a.rooms, a.rooms)
     held_rooms: tuple[str, ...] = ()
-    if rooms == "real":
+    if rooms in ("real", "held-out"):
         if not has_rooms:
             where = "no --real was given" if real is None else f"{real / REAL_ROOMS} is not a folder"
-            raise BuildError(f"--rooms real needs the real impulse responses ({where}): pass --real DIR "
+            raise BuildError(f"--rooms {rooms} needs the real impulse responses ({where}): pass --real DIR "
                              f"(the folder holding {REAL_ROOMS}/, e.g. DATA/real)")
         try:
             held_rooms = RoomLibrary(real / REAL_ROOMS, holdout=a.room_holdout).held_out
         except AugmentError as e:
             raise BuildError(f"--room-holdout {a.room_holdout}: {e}") from e
+    if rooms == "held-out":
+        if a.only_split != "test":
+            raise BuildError("--rooms held-out puts every take in a held-out room: only the test split may "
+                             "(pass --only-split test), so that no training take is heard in one")
+        if not held_rooms:
+            raise BuildError(f"--rooms held-out: --room-holdout {a.room_holdout} holds no room out")
     codec = a.codec_probability
     if codec is None:
         try:
@@ -503,7 +537,7 @@ def resolve_audio(a: argparse.Namespace) -> AudioSettings:
         except AugmentError as e:
             raise BuildError(f"--codec-probability {codec}: {e}") from e
     return AudioSettings(str(real) if real is not None else "", held_notes, rooms, held_rooms, a.mic,
-                         float(codec))
+                         float(codec), a.sampler_notes)
 
 
 def print_summary(s: dict, out: Path) -> None:
@@ -517,10 +551,13 @@ def print_summary(s: dict, out: Path) -> None:
     if au:
         if au["sampler"]:
             sa = au["sampler"]
-            print(f"  sampler    {sa['takes']} takes, {len(sa['files_played'])} real notes played, "
+            side = " (the held-out ones only)" if sa["notes_played"] == "held-out" else ""
+            print(f"  sampler    {sa['takes']} takes, {len(sa['files_played'])} real notes played{side}, "
                   f"{len(sa['held_out'])} held out ({sa['holdout']})")
         rooms = au["rooms"]
-        held = f", {len(rooms['held_out'])} held out ({rooms['holdout']})" if rooms["kind"] == "real" else ""
+        held = ""
+        if rooms["kind"] in ("real", "held-out"):
+            held = f", {len(rooms['used'])} used, {len(rooms['held_out'])} held out ({rooms['holdout']})"
         print(f"  rooms      {rooms['kind']}{held}; codec {au['codec']['takes']}")
     print(f"  motion: max bone-length deviation {s['max_bone_dev_mm']} mm, "
           f"max joint speed {s['max_joint_speed_mps']} m/s; rows repaired {s['repaired_rows']}")
@@ -540,8 +577,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--fps", type=int, default=F.FPS, choices=F.SUPPORTED_FPS)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--renderer", default="fluidsynth", choices=("fluidsynth", "builtin", "sampler", "mixed"),
-                    help="mixed: the sampler (with --real), the soundfonts and the built-in synth")
+    ap.add_argument("--renderer", default=None, choices=("fluidsynth", "builtin", "sampler", "mixed"),
+                    help="mixed: the sampler (with --real), the soundfonts and the built-in synth (default "
+                         "fluidsynth; sampler with --held-out-timbre)")
     ap.add_argument("--real", type=Path, default=None, metavar="DIR",
                     help=f"folder of the real recordings ({REAL_NOTES}/ with notes.csv, {REAL_ROOMS}/), e.g. "
                          "DATA/real: the sampler and the real rooms need it (default: none)")
@@ -550,9 +588,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "third note), SEED/FRACTION, none, or file names (a,b,… or @LIST)")
     ap.add_argument("--sampler-share", type=float, default=SAMPLER_SHARE, metavar="P",
                     help=f"share of --renderer mixed takes played by the sampler (default {SAMPLER_SHARE})")
-    ap.add_argument("--rooms", default="auto", choices=("auto", "real", "synthetic"),
-                    help="room of every take: real impulse responses from --real, synthetic ones, or auto "
-                         "(real when --real has them)")
+    ap.add_argument("--rooms", default=None, choices=("auto", "real", "synthetic", "held-out"),
+                    help="room of every take: real impulse responses from --real, synthetic ones, auto "
+                         "(real when --real has them; the default), or held-out: the held-out real rooms "
+                         "only (with --only-split test)")
     ap.add_argument("--room-holdout", default="every-5", metavar="SPEC",
                     help="real rooms never used in train/validation takes (default every-5 of the rooms by "
                          "name); same forms as --sampler-holdout")
@@ -561,11 +600,34 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "ffmpeg is installed, else 0)")
     ap.add_argument("--mic", action=argparse.BooleanOptionalAction, default=True,
                     help="a random microphone colour on every take (default on)")
+    ap.add_argument("--sampler-notes", default=None, choices=SAMPLER_NOTES_CHOICES,
+                    help="the side of --sampler-holdout the sampler plays: kept (the default) or held-out, "
+                         "the held-out notes only (with --renderer sampler --only-split test)")
+    ap.add_argument("--only-split", default=None, choices=SPLITS, metavar="SPLIT",
+                    help="write only the takes of this split (train, validation or test), the pieces split "
+                         "as in a build of all of them")
+    ap.add_argument("--held-out-timbre", action="store_true",
+                    help="the held-out-timbre test set: --only-split test --renderer sampler --sampler-notes "
+                         "held-out --rooms held-out (needs --real)")
     ap.add_argument("--pieces", type=int, default=None, metavar="K", help="only the first K pieces")
     ap.add_argument("--takes", type=int, default=1, help="renditions per piece and annotator (default 1)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="worker processes (default: all cores)")
     a = ap.parse_args(argv)
+    if a.held_out_timbre:
+        for flag, key, want in (("--only-split", "only_split", "test"),
+                                ("--renderer", "renderer", "sampler"),
+                                ("--sampler-notes", "sampler_notes", "held-out"),
+                                ("--rooms", "rooms", "held-out")):
+            if getattr(a, key) not in (None, want):
+                ap.error(f"--held-out-timbre means {flag} {want}; got {flag} {getattr(a, key)}")
+            setattr(a, key, want)
+        if a.real is None:
+            ap.error("--held-out-timbre plays the held-out real notes in the held-out real rooms: "
+                     "pass --real DIR")
+    a.renderer = a.renderer or "fluidsynth"
+    a.rooms = a.rooms or "auto"
+    a.sampler_notes = a.sampler_notes or "kept"
     if a.ytvf is None and a.tnua is None and a.music21 <= 0:
         ap.error("give at least one source: --ytvf DIR, --tnua DIR or --music21 N")
     if a.pieces is not None and a.pieces < 1:
@@ -592,14 +654,20 @@ def main(argv=None) -> int:
             pieces = pieces[: a.pieces]
         splits = assign_splits(pieces, a.seed)
         rooms = None
-        if settings.rooms == "real":
+        if settings.real_rooms:
             from .render.augment import load_room_library
 
             lib = load_room_library(str(settings.rooms_dir), settings.room_held_out)
-            rooms = (lib.train, lib.held_out)
+            # held-out: every take (all of the test split) draws from the held-out rooms alone
+            rooms = (lib.held_out, ()) if settings.rooms == "held-out" else (lib.train, lib.held_out)
         jobs = make_jobs(pieces, splits, sorted(PERFORMERS), sounds, takes=a.takes, seed=a.seed,
                          fps=a.fps, out=a.out, weights=sound_weights(sounds, a.sampler_share), rooms=rooms,
                          audio=settings)
+        if a.only_split is not None:  # the plan of the whole build, less the other splits' takes
+            jobs = [j for j in jobs if j.split == a.only_split]
+            pieces = [p for p in pieces if splits[p.key] == a.only_split]
+            if not jobs:
+                raise BuildError(f"--only-split {a.only_split}: no piece falls in that split")
     except BuildError as e:
         print(f"dataset.build: error: {e}", file=sys.stderr)
         return 2
@@ -616,7 +684,10 @@ def main(argv=None) -> int:
         print("dataset.build: interrupted; files written so far are complete", file=sys.stderr)
         return 130
     summary = summarise(rows, pieces, time.perf_counter() - t0)
+    summary["only_split"] = a.only_split
     summary["audio"] = audio_summary(rows, settings, a)
+    summary["held_out_timbre"] = (a.only_split == "test" and settings.sampler_notes == "held-out"
+                                  and settings.rooms == "held-out")
     summary["settings"] = {k: str(v) for k, v in vars(a).items()}
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2))
     with open(a.out / "manifest.csv", "w", newline="") as f:

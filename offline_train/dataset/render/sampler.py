@@ -24,7 +24,8 @@ Playing, per stroke (:func:`offline_train.dataset.render.strokes`) and voice:
 
 * **sample choice** — the nearest sample (by nominal pitch) *on the note's string*; a
   note beyond that string's sampled range uses its nearest (highest or lowest) sample;
-  ties go to the lower sample. Held-out files are never loaded;
+  ties go to the lower sample. Held-out files are never loaded (a library built with
+  ``play="held-out"`` is the reverse: only they are, for the held-out-timbre test set);
 * **pitch** — variable-rate reading (4-point cubic interpolation) of the prepared
   sample along the shared pitch track (:func:`~offline_train.dataset.render.nominal_track`
   + :func:`~offline_train.dataset.render.vibrato_track`, none on open strings) plus a
@@ -100,6 +101,7 @@ CSV_COLUMNS = ("file", "string", "note", "midi", "dynamic", "articulation", "sec
 STRING_CODES = {"E": L.E, "A": L.A, "D": L.D, "G": L.G}
 STRING_NAMES = {v: k for k, v in STRING_CODES.items()}
 DEFAULT_HOLDOUT = "every-3"  # every third note per string (by pitch, the open note kept) is never heard
+SAMPLER_NOTES = ("kept", "held-out")  # the side of the hold-out a library plays: training audio, or the test
 WORK_SR = 48_000  # Hz, the rate samples are read and mixed at (for output rates up to 48 kHz)
 FRAME_S = 0.01  # s, frames of the level analysis
 ONSET_DB = -40.0  # dB below the loudest frame: the sample's sound starts here
@@ -257,14 +259,25 @@ class SampleLibrary:
     """The real notes of one folder, less the held-out ones (never even loaded).
 
     ``holdout``: a spec (:mod:`offline_train.dataset.render.holdout`; default
-    :data:`DEFAULT_HOLDOUT`) or an explicit list of file names.
+    :data:`DEFAULT_HOLDOUT`) or an explicit list of file names. ``play``: which side of
+    the hold-out the library plays (:data:`SAMPLER_NOTES`): ``"kept"`` (the default, for
+    training audio) or ``"held-out"``, the held-out notes only (the held-out-timbre test
+    set; the kept notes are then never loaded).
     """
 
-    def __init__(self, root: Path | str, *, holdout: str | tuple[str, ...] | list[str] = DEFAULT_HOLDOUT):
+    def __init__(self, root: Path | str, *, holdout: str | tuple[str, ...] | list[str] = DEFAULT_HOLDOUT,
+                 play: str = "kept"):
+        if play not in SAMPLER_NOTES:
+            raise RenderError(f"the sampler plays one of {SAMPLER_NOTES} of its notes, got {play!r}")
         self.root = Path(root)
+        self.play = play
         self.notes_all = read_notes_csv(self.root)
         self.held_out: tuple[str, ...] = resolve_sampler_holdout(self.root, holdout)
-        self.notes = [n for n in self.notes_all if n.file not in set(self.held_out)]
+        held = set(self.held_out)
+        self.notes = [n for n in self.notes_all if (n.file in held) == (play == "held-out")]
+        if not self.notes:
+            raise RenderError(f"the sample library {self.root} has no {play} note to play "
+                              f"({len(held)} of {len(self.notes_all)} held out)")
         self.by_string: dict[int, list[SampleNote]] = {s: [] for s in STRING_CODES.values()}
         for n in sorted(self.notes, key=lambda n: (n.midi, n.file)):
             self.by_string[n.string].append(n)
@@ -344,9 +357,10 @@ class SampleLibrary:
 
 
 @lru_cache(maxsize=4)
-def load_library(root: str, held_out: tuple[str, ...]) -> SampleLibrary:
-    """One :class:`SampleLibrary` per folder and held-out set per process (build workers share it)."""
-    return SampleLibrary(root, holdout=list(held_out))
+def load_library(root: str, held_out: tuple[str, ...], play: str = "kept") -> SampleLibrary:
+    """One :class:`SampleLibrary` per folder, held-out set and side played (``play``) per process (build
+    workers share it)."""
+    return SampleLibrary(root, holdout=list(held_out), play=play)
 
 
 # ---------------------------------------------------------------------------
@@ -827,4 +841,5 @@ def render_sampler(
         info["articulations"] = {k: v for k, v in ctx.articulation_counts.items() if v}
         info["max_shift_st"] = round(max((abs(s) for s in ctx.shifts), default=0.0), 3)
         info["held_out"] = list(lib.held_out)
+        info["notes_played"] = lib.play
     return normalise_peak(out)
