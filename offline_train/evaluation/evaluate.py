@@ -279,11 +279,12 @@ def take_audio(data: Path, split: str, name: str) -> tuple[np.ndarray, int]:
         return z["audio"].astype(np.float32), int(z["sr"]) if "sr" in z.files else F.SAMPLE_RATE
 
 
-def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = None):
+def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = None, *, decoder=None):
     """A model file's answers for a recording, exactly as the engine gives them: the audio streamed
     through :class:`realtime.engine.Engine` (features, the heard pitch, the decoded fingering the motion
     network plays, the model's states carried), unpaced and unsmoothed, one hop a chunk; ``n_frames``:
-    the frames to answer (default all the audio holds).
+    the frames to answer (default all the audio holds); ``decoder``: the fingering decoder's settings
+    (a :class:`realtime.fingering.DecoderConfig`; default the engine's).
 
     Returns :class:`Streamed`: posteriors (T, C) per head, joints (T, 75, 3) body-normalised m, the
     engine's codes (bow as the network says; string, finger and position as decoded), heard f0 and
@@ -303,7 +304,7 @@ def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = Non
     if n_frames is not None:
         x = x[: n_frames * hop]
     rec = Recorder()
-    engine = Engine(stepper, [rec], max_lag_s=None)
+    engine = Engine(stepper, [rec], max_lag_s=None, decoder=decoder)
     engine.run((Chunk(x[i : i + hop], 0.0, min(i + hop, len(x)) / rate) for i in range(0, len(x), hop)),
                flush=True)
     a = rec.arrays(stepper.fps)
@@ -311,9 +312,10 @@ def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = Non
                     a["pitch_hz"], a["time"])
 
 
-def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int):
-    """:func:`stream_audio` of a take: one answer per mel frame of the take (checked)."""
-    out = stream_audio(stepper, audio, sr, len(take.mel))
+def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int, *, decoder=None):
+    """:func:`stream_audio` of a take: one answer per mel frame of the take (checked); ``decoder``: the
+    fingering decoder's settings (default the engine's)."""
+    out = stream_audio(stepper, audio, sr, len(take.mel), decoder=decoder)
     if len(out.joints) != len(take.mel):
         raise EvalError(f"{take.name}: the engine answered {len(out.joints)} frames for {len(take.mel)} mel "
                         "frames")

@@ -1,7 +1,8 @@
 """The held-out-timbre measurement (issue 14): a model file, as the engine streams it, on a held-out timbre.
 
     python -m offline_train.evaluation.held_out_timbre --data DIR --model FILE.onnx \\
-        [--split test] [--source ytvf|tnua|music21] [--out FILE.json] [--jobs J] [--limit N]
+        [--split test] [--source ytvf|tnua|music21] [--out FILE.json] [--jobs J] [--limit N] \\
+        [--decoder NAME=VALUE ...]
 
 ``DIR`` is a build made with ``python -m offline_train.dataset.build ... --held-out-timbre``: the test
 split's pieces, every take played by the sampler from the held-out real notes only, in the held-out real
@@ -96,17 +97,49 @@ def score_codes(labels: np.ndarray, notes: np.ndarray | None, fps: int, answers:
 
 
 _STEPPER = None  # one per worker process
+_DECODER = None  # the fingering decoder's settings (a DecoderConfig; None: the engine's default)
 
 
-def _open(model: str) -> None:
-    global _STEPPER
+def _open(model: str, decoder=None) -> None:
+    global _STEPPER, _DECODER
     from .evaluate import open_model_file
 
     _STEPPER = open_model_file(Path(model), 60)
+    _DECODER = decoder
 
 
-def score_take(path: Path, stepper=None) -> dict:
-    """Stream one built take through the engine and score it (:func:`score_codes`) beside the rule."""
+def decoder_config(settings: list[str] | dict | None):
+    """``NAME=VALUE`` strings (or a dict) → a :class:`realtime.fingering.DecoderConfig`; None when empty."""
+    import dataclasses
+
+    from realtime.fingering import DecoderConfig
+
+    if not settings:
+        return None
+    if not isinstance(settings, dict):
+        d = {}
+        for item in settings:
+            name, sep, value = item.partition("=")
+            if not sep:
+                raise ValueError(f"decoder setting {item!r}: expected NAME=VALUE")
+            d[name.strip()] = value
+        settings = d
+    names = {f.name for f in dataclasses.fields(DecoderConfig)}
+    kw = {}
+    for name, value in settings.items():
+        if name not in names:
+            raise ValueError(f"decoder setting {name!r}: not one of {', '.join(sorted(names))}")
+        try:
+            kw[name] = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"decoder setting {name}={value!r}: not a number") from None
+    return DecoderConfig(**kw)
+
+
+def score_take(path: Path, stepper=None, decoder=None) -> dict:
+    """Stream one built take through the engine and score it (:func:`score_codes`) beside the rule;
+    ``decoder``: the fingering decoder's settings (default those given to :func:`_open`, else the
+    engine's)."""
     from offline_train.training.data import load_take
 
     from .evaluate import EvalError, pitch_lowest_position, stream_model_file
@@ -123,7 +156,7 @@ def score_take(path: Path, stepper=None) -> dict:
         audio, sr = z["audio"].astype(np.float32), int(z["sr"])
         mel = z["mel"].astype(np.float32)
         meta = {k: str(z[k]) if k in z.files else "" for k in ("source", "sound", "room", "piece")}
-    out = stream_model_file(st, take, audio, sr)
+    out = stream_model_file(st, take, audio, sr, decoder=decoder if decoder is not None else _DECODER)
     answers = {"engine": out.codes(), "network": network_codes(out.posteriors),
                "rule": pitch_lowest_position(audio, sr, len(take), take.fps, mel=mel)}
     rec = score_codes(take.labels, take.notes, take.fps, answers)
@@ -242,8 +275,9 @@ def build_info(data: Path) -> dict:
 
 
 def evaluate(data: Path, model: Path, *, split: str = "test", source: str = "", jobs: int = 1,
-             limit: int | None = None, log=print) -> dict:
-    """Score every take of ``data/split`` (of ``source`` only, when given; the first ``limit``)."""
+             limit: int | None = None, decoder=None, log=print) -> dict:
+    """Score every take of ``data/split`` (of ``source`` only, when given; the first ``limit``);
+    ``decoder``: the fingering decoder's settings (a DecoderConfig; default the engine's)."""
     from .evaluate import EvalError
 
     files = sorted((Path(data) / split).glob("*.npz"))
@@ -261,7 +295,7 @@ def evaluate(data: Path, model: Path, *, split: str = "test", source: str = "", 
     records: list[dict] = []
     t0 = time.perf_counter()
     if jobs <= 1:
-        _open(str(model))
+        _open(str(model), decoder)
         for i, f in enumerate(files):
             records.append(score_take(f))
             log(f"held_out_timbre: {i + 1}/{len(files)} {f.stem} ({time.perf_counter() - t0:.0f} s)")
@@ -270,14 +304,20 @@ def evaluate(data: Path, model: Path, *, split: str = "test", source: str = "", 
 
         _open(str(model))  # checked here first: a bad file is one clear error
         ctx = mp.get_context("spawn")
-        with ctx.Pool(jobs, initializer=_open, initargs=(str(model),)) as workers:
+        with ctx.Pool(jobs, initializer=_open, initargs=(str(model), decoder)) as workers:
             for i, r in enumerate(workers.imap(_score_path, [str(f) for f in files])):
                 records.append(r)
                 log(f"held_out_timbre: {i + 1}/{len(files)} {r['name']} ({time.perf_counter() - t0:.0f} s)")
     pooled = pool(records)
     by_source = {s: pool([r for r in records if r["source"] == s])
                  for s in sorted({r["source"] for r in records})}
-    return {"data": str(Path(data) / split), "model": str(model), "build": build_info(data), "pooled": pooled,
+    import dataclasses
+
+    from realtime.fingering import DecoderConfig
+
+    dec = dataclasses.asdict(decoder if decoder is not None else DecoderConfig())
+    return {"data": str(Path(data) / split), "model": str(model), "build": build_info(data), "decoder": dec,
+            "pooled": pooled,
             "goals": goals(pooled), "by_source": by_source, "elapsed_s": round(time.perf_counter() - t0, 1),
             "per_take": records}
 
@@ -294,8 +334,17 @@ def main(argv=None) -> int:
                     help="JSON of the figures (default DATA/held_out_timbre.json)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N takes")
+    ap.add_argument("--decoder", nargs="+", default=[], metavar="NAME=VALUE",
+                    help="fingering decoder settings (realtime.fingering.DecoderConfig fields, e.g. "
+                         "crossing=3 shift=4; default the engine's)")
     a = ap.parse_args(argv)
     from .evaluate import EvalError
+
+    try:
+        decoder = decoder_config(a.decoder)
+    except ValueError as e:
+        print(f"held_out_timbre: error: {e}", file=sys.stderr)
+        return 2
 
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     info = build_info(a.data)
@@ -303,7 +352,8 @@ def main(argv=None) -> int:
         log(f"held_out_timbre: warning: {a.data}/summary.json does not mark a held-out-timbre build "
             "(offline_train.dataset.build --held-out-timbre); scoring it anyway")
     try:
-        res = evaluate(a.data, a.model, split=a.split, source=a.source, jobs=a.jobs, limit=a.limit, log=log)
+        res = evaluate(a.data, a.model, split=a.split, source=a.source, jobs=a.jobs, limit=a.limit,
+                       decoder=decoder, log=log)
     except (EvalError, ValueError) as e:
         print(f"held_out_timbre: error: {e}", file=sys.stderr)
         return 2
