@@ -145,7 +145,9 @@ def test_capture_metronome(jack):
     if r["device_overflows"] == 0:
         assert r["rate_out"] == pytest.approx(24000, rel=0.01) and np.all(gaps == period), r
     assert r["click_hz"] == pytest.approx(CLICK_HZ, abs=30)
-    assert r["peak"] == pytest.approx(0.5, abs=0.05)
+    # the click's sharp onset rings through the band-limited resampler a little above its 0.5 (up to 0.554
+    # measured here); a lost period cuts a click off, and that step rings more
+    assert 0.45 <= r["peak"] <= (0.6 if r["device_overflows"] == 0 else 0.65), r
     assert r["ring_overflows"] == 0
 
 
