@@ -32,6 +32,7 @@ import io
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Iterable
@@ -48,6 +49,17 @@ RECORD = ".fetched-{}.json"  # one per set: two sets may deliver into one folder
 _OFFLINE = re.compile(r"could not resolve host|failed to connect|connection refused|network is unreachable|"
                       r"connection timed out|timed out|could not read from remote|unable to access|"
                       r"temporary failure in name resolution|no route to host", re.I)
+
+
+def default_data_root() -> Path:
+    """Where the data sets are read from when none is given, as ``make`` chooses: ``SYNCVIOLIN_DATA``,
+    else ``../shared/data`` beside the checkout when it is there, else ``data/sources`` (what this
+    module writes)."""
+    if os.environ.get("SYNCVIOLIN_DATA"):
+        return Path(os.environ["SYNCVIOLIN_DATA"])
+    repo = Path(__file__).resolve().parents[1]
+    shared = repo.parent / "shared" / "data"
+    return shared if shared.is_dir() else repo / DEFAULT_OUT
 
 
 class FetchError(RuntimeError):
@@ -132,7 +144,7 @@ class Repository:
             return
         tmp = self.dir.with_name(self.dir.name + ".partial")
         if tmp.exists():
-            _rmtree(tmp)
+            shutil.rmtree(tmp)
         tmp.parent.mkdir(parents=True, exist_ok=True)
         self._remote(["-c", "fetch.fsckObjects=true", "clone", "--quiet", "--bare", "--filter=blob:none",
                       self.url, str(tmp)])
@@ -176,12 +188,6 @@ class Repository:
 
     def _blob(self, oid: str) -> bytes:
         return _git(["cat-file", "blob", oid], cwd=self.dir)
-
-
-def _rmtree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path)
 
 
 # ----------------------------------------------------------------------------- conversions

@@ -31,7 +31,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from .evaluation.real_audio import default_real_root
+from .fetch import default_data_root
 
 #: (name, extra train arguments); the order is the order of work
 #: the bidirectional reference keeps its best validated checkpoint (validated every 500 steps: its motion
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
     for name, p in procs.items():
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")
-    real = a.real or default_real_root()
+    real = a.real or default_data_root() / "real"
     real_res = None
     if (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir():
         print(f"pipeline: the engine on real recordings ({real}) → {a.runs / 'real'}", flush=True)

@@ -60,6 +60,7 @@ CATCH_UP_FRAMES = 4.0  # a stale backlog is still answered when that takes at mo
 LOAD_WINDOW = 64  # chunks whose compute time per audio second give the engine's recent pace
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
+_HEAD_ROWS = np.arange(len(L.HEADS))  # one row per head of a frame's side-by-side posteriors
 
 
 def prepare_for_realtime(switch_interval_s: float | None = SWITCH_INTERVAL_S) -> None:
@@ -337,7 +338,7 @@ class Engine:
                 joints = joints * scale
             bow = int(np.argmax(heads[0, : L.N_CLASSES["bow"]]))
             codes = np.array([bow, s_code, f_code, p_code], np.int8)
-            conf4 = heads[np.arange(len(L.HEADS)), codes]
+            conf4 = heads[_HEAD_ROWS, codes]
             code_rows = [int(c) for c in codes]
             heard = ring[(f_in - k) % (k + 1)]  # the onset decision of the frame it describes: k frames ago
             onset = heard or self._onset_pending

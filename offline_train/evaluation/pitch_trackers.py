@@ -33,7 +33,6 @@ import csv
 import importlib
 import importlib.util
 import json
-import os
 import sys
 import time
 import types
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from models import features as F
+from offline_train.fetch import default_data_root
 
 SR = F.SAMPLE_RATE  # 24 000 Hz, the engine's rate
 FPS = F.FPS  # 60
@@ -669,15 +669,6 @@ def make_tracker(spec: str, lookaheads_ms=DEFAULT_LOOKAHEADS_MS, pads=DEFAULT_PA
 
 # ----------------------------------------------------------------------------------------------------
 # data
-
-
-def default_data_root() -> Path:
-    """../shared/data beside the checkout if present, else data/sources (as ``make`` chooses)."""
-    repo = Path(__file__).resolve().parents[2]
-    if os.environ.get("SYNCVIOLIN_DATA"):
-        return Path(os.environ["SYNCVIOLIN_DATA"])
-    shared = repo.parent / "shared" / "data"
-    return shared if shared.is_dir() else repo / "data" / "sources"
 
 
 def load_audio(path: Path) -> np.ndarray:

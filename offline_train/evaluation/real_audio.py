@@ -33,6 +33,7 @@ import numpy as np
 
 from models import fingering as FG
 from models import labels as L
+from offline_train.fetch import default_data_root
 
 from .evaluate import stream_audio
 
@@ -209,12 +210,6 @@ def plot(res: dict, stepper, phrase: Path, out: Path) -> list[Path]:
     return paths
 
 
-def default_real_root() -> Path:
-    here = Path(__file__).resolve().parents[2]
-    shared = here.parent / "shared" / "data" / "real"
-    return shared if shared.is_dir() else here / "data" / "sources" / "real"
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_train.evaluation.real_audio",
                                  description=__doc__.split("\n")[0])
@@ -229,7 +224,7 @@ def main(argv=None) -> int:
 
     from .evaluate import EvalError, open_model_file
 
-    root = a.real or default_real_root()
+    root = a.real or default_data_root() / "real"
     try:
         if not (root / "iowa_violin" / "notes.csv").is_file() or not (root / "coler2011_violin").is_dir():
             raise EvalError(f"{root}: expected iowa_violin/notes.csv and coler2011_violin/ (make fetch-data)")
