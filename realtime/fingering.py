@@ -11,8 +11,10 @@ violinist or a fingering HMM would:
   change from the previous placement a cost per hand shift (plus per semitone of travel) and per
   string crossed — an online max-product (Viterbi) recursion over the placements of successive notes;
 - **hysteresis**: the heard note changes only when the pitch leaves it by more than half a semitone
-  plus :attr:`DecoderConfig.note_hysteresis_st` (vibrato does not change the note), and within a note
-  another placement takes over only when its score is :attr:`DecoderConfig.hysteresis` better.
+  plus :attr:`DecoderConfig.note_hysteresis_st` (vibrato does not change the note) and stays on the new
+  note for :attr:`DecoderConfig.min_note_s` (a glide's passing pitches and an attack's scratch are not
+  notes: each would force a string that can play it); within a note another placement takes over only
+  when its score is :attr:`DecoderConfig.hysteresis` better.
 
 So the emitted fingering always plays the heard note, and it changes with the notes, not with every
 flicker of the posteriors. A pitch is *heard* when the tracker is confident and the pitch lies on
@@ -63,6 +65,7 @@ class DecoderConfig:
     hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
     note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
+    min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
     strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand
@@ -71,7 +74,7 @@ class DecoderConfig:
 
     def __post_init__(self) -> None:
         for name in ("shift", "shift_per_st", "crossing", "hysteresis", "note_hysteresis_st", "hold_s",
-                     "position_cost", "strain_cost"):
+                     "min_note_s", "position_cost", "strain_cost"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
@@ -108,6 +111,7 @@ class FingeringDecoder:
     def __init__(self, fps: float, config: DecoderConfig | None = None) -> None:
         self.cfg = config or DecoderConfig()
         self.hold_frames = int(round(self.cfg.hold_s * fps))
+        self.min_note_frames = max(1, int(round(self.cfg.min_note_s * fps)))
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
         self._cands = {p: _candidates(p, self.cfg) for p in pitches}
         self._log_floor = math.log(self.cfg.posterior_floor)
@@ -115,12 +119,14 @@ class FingeringDecoder:
 
     def reset(self) -> None:
         self.note: int | None = None  # the heard note (MIDI)
+        self._pending: int | None = None  # a new pitch heard for fewer than min_note_frames …
+        self._pending_n = 0  # … this many frames so far
         self.chosen: int | None = None  # the state emitted last while a note was heard
         self._prev: np.ndarray | None = None  # the previous note frame's candidate states …
         self._delta: np.ndarray | None = None  # … and their scores
         self._unheard = 0
         self.decoded = 0  # frames placed among the heard note's fingerings
-        self.held = 0  # frames that kept the last fingering through a gap in the pitch
+        self.held = 0  # frames that kept the last fingering through a gap in the pitch or a passing pitch
         self.fallback = 0  # frames answered by the network's own codes (playing, no pitch for long)
 
     # ------------------------------------------------------------------ per frame
@@ -142,17 +148,32 @@ class FingeringDecoder:
             return (int(np.argmax(ps)), int(np.argmax(posteriors["position"])),
                     int(np.argmax(posteriors["finger"])))
         self._unheard = 0
+        if self._pending is not None and self.chosen is not None:  # a passing pitch: the note's fingering
+            self.held += 1
+            return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
         self.decoded += 1
         j = self._decode(note, posteriors)
         return int(_S[j]), int(_P[j]), int(_F[j])
 
     def _heard_note(self, f0_hz: float, confidence: float) -> int | None:
+        """The note the frame plays: the first pitch after a gap at once; a change of pitch once the new
+        one has lasted :attr:`min_note_frames` (the old note is kept until then); None when unheard."""
         if not (f0_hz > 0 and confidence >= self.cfg.min_confidence and math.isfinite(f0_hz)):
-            self.note = None
+            self.note, self._pending = None, None
             return None
         midi = 69.0 + 12.0 * math.log2(f0_hz / self.cfg.a4_hz)
-        if self.note is None or abs(midi - self.note) > 0.5 + self.cfg.note_hysteresis_st:
-            self.note = int(round(midi))
+        if self.note is None:
+            self.note, self._pending = int(round(midi)), None
+        elif abs(midi - self.note) > 0.5 + self.cfg.note_hysteresis_st:
+            new = int(round(midi))
+            if new == self._pending:
+                self._pending_n += 1
+            else:
+                self._pending, self._pending_n = new, 1
+            if self._pending_n >= self.min_note_frames:
+                self.note, self._pending = new, None
+        else:
+            self._pending = None
         return self.note if self.note in self._cands else None
 
     def _decode(self, note: int, post: dict[str, np.ndarray]) -> int:

@@ -65,11 +65,35 @@ def test_a_scale_is_played_where_the_network_hears_it_and_every_code_sounds_its_
     notes = [69, 71, 73, 74, 76, 78, 80, 81]  # A major up the A string (the network hears the A string)
     frames = [(hz(n), 0.9, post(L.A, 0 if n < 76 else 2)) for n in notes for _ in range(12)]
     got = run(dec, frames)
-    for (s, p, f), n in zip(got, np.repeat(notes, 12), strict=True):
-        assert n in FG.pitches_of(s, p, f), (n, s, p, f)
+    k = dec.min_note_frames  # a new note is adopted on its k-th frame; the first after silence at once
+    assert k == 3
+    for i, ((s, p, f), n) in enumerate(zip(got, np.repeat(notes, 12), strict=True)):
+        sounds = n if i < 12 or i % 12 >= k - 1 else notes[i // 12 - 1]
+        assert sounds in FG.pitches_of(s, p, f), (i, n, s, p, f)
     assert all(s == L.A for s, _, _ in got)
-    assert got[0] == (L.A, 0, L.OPEN) and got[12] == (L.A, 0, 1)
-    assert dec.decoded == len(frames) and dec.held == dec.fallback == 0
+    assert got[0] == (L.A, 0, L.OPEN) and got[12 + k - 1] == (L.A, 0, 1) and got[12 + k - 2] == got[0]
+    assert dec.held == 7 * (k - 1) and dec.decoded == len(frames) - dec.held and dec.fallback == 0
+
+
+def test_passing_pitches_shorter_than_the_minimum_note_do_not_change_the_fingering():
+    # a glide from A4 to E5 on the A string, through 2-frame passing pitches that the D string or the
+    # E string would play: the fingering goes from the A to the E without stopping on them
+    dec = FingeringDecoder(FPS)
+    frames = [(hz(69), 0.9, post(L.A, 0, sharp=0.8))] * 10
+    for m in (70.6, 72.2, 73.4):  # each heard for 2 frames, off by more than the note's hysteresis
+        frames += [(hz(m), 0.9, post(L.D, 0, sharp=0.4))] * 2
+    frames += [(hz(76), 0.9, post(L.A, 0, sharp=0.8))] * 10
+    got = run(dec, frames)
+    assert set(got[:16]) == {got[0]} and 69 in FG.pitches_of(*got[0])
+    assert all(76 in FG.pitches_of(*g) for g in got[16 + dec.min_note_frames - 1:])
+    assert sum(a != b for a, b in zip(got, got[1:], strict=False)) == 1
+    # with no minimum the passing pitches are notes, each played (B and C share the index's code)
+    dec0 = FingeringDecoder(FPS, DecoderConfig(min_note_s=0.0))
+    assert dec0.min_note_frames == 1
+    got0 = run(dec0, frames)
+    assert all(round(m) in FG.pitches_of(*g) for g, m in zip(got0[10:16], np.repeat([70.6, 72.2, 73.4], 2),
+                                                               strict=True))
+    assert sum(a != b for a, b in zip(got0, got0[1:], strict=False)) >= 3
 
 
 def test_the_string_follows_the_network_among_the_placements_of_the_note():
@@ -148,7 +172,7 @@ def test_the_fingering_row_is_the_one_hot_of_the_codes():
 
 
 @pytest.mark.parametrize("field,value", [("shift", -1.0), ("hysteresis", math.inf), ("min_confidence", 1.5),
-                                         ("posterior_floor", 0.0)])
+                                         ("posterior_floor", 0.0), ("min_note_s", -0.1)])
 def test_bad_settings_are_refused(field, value):
     with pytest.raises(ValueError, match=field):
         DecoderConfig(**{field: value})

@@ -117,3 +117,44 @@ def test_a_build_without_takes_is_a_clear_error(tmp_path, capsys):
     assert HT.main(["--data", str(tmp_path), "--model", str(MODEL)]) == 2
     err = capsys.readouterr().err
     assert "does not mark a held-out-timbre build" in err and "no test takes" in err
+
+
+def test_the_decoder_replayed_over_cached_takes_is_the_engines_decoding(held_out_build, tmp_path, capsys):
+    """offline_train.evaluation.decoder_tuning: a take streamed once, the decoder replayed over its frames
+    for other settings; the replay of the engine's settings is the engine's own codes, frame for frame."""
+    from offline_train.evaluation import decoder_tuning as DT
+    from realtime.fingering import DecoderConfig
+
+    cache, out = tmp_path / "cache.npz", tmp_path / "grid.json"
+    argv = ["--data", str(held_out_build), "--split", "test", "--model", str(MODEL), "--cache", str(cache),
+            "--out", str(out), "--grid", "min_note_s=0,0.05", "crossing=0.6,3"]
+    assert DT.main(argv) == 0
+    captured = capsys.readouterr()
+    assert "streamed 3/3" in captured.err and cache.is_file()
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["settings"] for r in rows] == [{"min_note_s": "0", "crossing": "0.6"},
+                                            {"min_note_s": "0", "crossing": "3"},
+                                            {"min_note_s": "0.05", "crossing": "0.6"},
+                                            {"min_note_s": "0.05", "crossing": "3"}]
+    recs = DT.load_cache(cache, DT._cache_key(MODEL, sorted((held_out_build / "test").glob("*.npz")), None))
+    assert recs is not None and len(recs) == 3
+    for r in recs:
+        np.testing.assert_array_equal(DT.replay(r), r["engine"])  # the engine streamed the default
+        assert len(r["labels"]) == len(r["pitch_hz"]) == len(r["post_string"]) == len(r["rule"])
+    # the default row scored from the replay equals held_out_timbre's scoring of the streamed engine
+    hot = HT.main(["--data", str(held_out_build), "--model", str(MODEL), "--out", str(tmp_path / "h.json")])
+    assert hot == 0
+    p = json.loads((tmp_path / "h.json").read_text())["pooled"]
+    row = DT.summary_row({}, DT.score_setting(recs, {k: repr(v) for k, v in vars(DecoderConfig()).items()}))
+    for h in HT.GOAL_HEADS:
+        assert row["frame_acc"][h] == p["frame_acc"]["engine"][h]
+        assert row["change_ratio"][h] == p["change_ratio"]["engine"][h]
+        assert row["rule_frame_acc"][h] == p["frame_acc"]["rule"][h]
+    # a second run reads the cache; a bad setting is refused before any streaming
+    capsys.readouterr()
+    assert DT.main(argv[:-3]) == 0
+    assert "3 takes from" in capsys.readouterr().err
+    assert DT.main([*argv[:-3], "--grid", "shift=-1"]) == 2
+    assert "shift must be a finite number >= 0" in capsys.readouterr().err
+    assert DT.main([*argv[:-3], "--grid", "shift"]) == 2
+    assert "expected NAME=V1,V2" in capsys.readouterr().err

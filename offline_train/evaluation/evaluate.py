@@ -309,7 +309,7 @@ def stream_audio(stepper, audio: np.ndarray, sr: int, n_frames: int | None = Non
                flush=True)
     a = rec.arrays(stepper.fps)
     return Streamed({h: a[f"post_{h}"] for h in L.HEADS}, a["joints"], np.stack([a[h] for h in L.HEADS], 1),
-                    a["pitch_hz"], a["time"])
+                    a["pitch_hz"], a["time"], a["pitch_confidence"])
 
 
 def stream_model_file(stepper, take: Take, audio: np.ndarray, sr: int, *, decoder=None):
@@ -326,9 +326,10 @@ class Streamed:
     """What :func:`stream_audio` returns: the engine's answers for a recording, frame by frame."""
 
     def __init__(self, posteriors: dict[str, np.ndarray], joints: np.ndarray, codes: np.ndarray,
-                 pitch_hz: np.ndarray, time_s: np.ndarray) -> None:
+                 pitch_hz: np.ndarray, time_s: np.ndarray, pitch_confidence: np.ndarray) -> None:
         self.posteriors, self.joints, self._codes = posteriors, joints, codes
         self.pitch_hz, self.time = pitch_hz, time_s
+        self.pitch_confidence = pitch_confidence
 
     def codes(self) -> np.ndarray:
         return self._codes
