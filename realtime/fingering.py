@@ -18,7 +18,8 @@ violinist or a fingering HMM would:
 
 So the emitted fingering always plays the heard note, and it changes with the notes, not with every
 flicker of the posteriors. A pitch is *heard* when the tracker is confident and the pitch lies on
-the violin (open G to the top of the E string: mains hum, room tone and most noise are not heard).
+the violin (open G to the top of the E string, and up to a semitone below the open G, heard as the open
+G: mains hum, room tone and most noise are not heard).
 Where none is heard:
 
 - *silence* (the network's "none" for the string is the likeliest): "none" on every head;
@@ -41,6 +42,10 @@ from models import fingering as FG
 from models import labels as L
 from models.modelfile import FINGERING_DIM, FINGERING_HEADS
 
+#: a pitch from here (MIDI; F#3 − 40 cents, 181 Hz, above the 180 Hz of 60 Hz mains' third harmonic) up to
+#: the open G is heard as the open G, the only placement within a semitone of it: a violin tuned low (at
+#: baroque pitch, or with a slack G string) plays its open G there
+LOW_G_FROM = L.VIOLIN_LOWEST_MIDI - 1.4
 N_STATES = FG.N_STRINGS * L.N_POSITIONS * FG.N_FINGERS  # every (string, position, finger)
 _OFFSET = {h: sum(L.N_CLASSES[g] for g in FINGERING_HEADS[:i]) for i, h in enumerate(FINGERING_HEADS)}
 
@@ -162,6 +167,8 @@ class FingeringDecoder:
             self.note, self._pending = None, None
             return None
         midi = 69.0 + 12.0 * math.log2(f0_hz / self.cfg.a4_hz)
+        if LOW_G_FROM <= midi < L.VIOLIN_LOWEST_MIDI:  # a G string tuned low (or baroque pitch): the open G
+            midi = float(L.VIOLIN_LOWEST_MIDI)
         if self.note is None:
             self.note, self._pending = int(round(midi)), None
         elif abs(midi - self.note) > 0.5 + self.cfg.note_hysteresis_st:

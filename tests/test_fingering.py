@@ -155,6 +155,10 @@ def test_low_confidence_and_pitches_off_the_violin_are_not_heard():
                      (math.nan, 0.9), (-440.0, 0.9), (0.0, 1.0)):
         assert dec.push(f0, conf, silent()) == none, (f0, conf)
     assert dec.decoded == 0
+    # from F#3 − 40 cents up to the open G: the open G (a G string tuned low, baroque pitch)
+    for f0 in (hz(53.65), hz(54.0), 185.0, hz(54.9)):
+        s, p, f = FingeringDecoder(FPS).push(f0, 0.9, silent())
+        assert (s, f) == (L.G, L.OPEN), f0
 
 
 def test_a_heard_pitch_is_placed_even_where_the_network_says_silence():

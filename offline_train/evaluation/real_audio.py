@@ -127,9 +127,20 @@ def consistent(codes: np.ndarray, ref_hz: np.ndarray) -> np.ndarray:
     return out
 
 
+def playable(ref_hz: np.ndarray) -> np.ndarray:
+    """Per frame: the reference is voiced and its nearest semitone ±1 reaches the violin's range (open G
+    to the top of the E string) in standard tuning, so that some fingering can be consistent with it."""
+    f = np.asarray(ref_hz, np.float64)
+    n = np.round(69 + 12 * np.log2(np.maximum(f, 1e-9) / 440.0))
+    return (f > 0) & (n >= L.VIOLIN_LOWEST_MIDI - 1) & (n <= L.VIOLIN_HIGHEST_MIDI + 1)
+
+
 def real_phrases(stepper, root: Path, log=print) -> dict:
+    """Per phrase and pooled over the voiced frames: raw pitch accuracy, consistency, and the ceiling of
+    consistency (the share of voiced frames some violin fingering can play, :func:`playable`) with the
+    consistency on those frames alone."""
     per = {}
-    tot = {"voiced": 0, "rpa": 0, "consistent": 0}
+    tot = {"voiced": 0, "rpa": 0, "consistency": 0, "playable": 0, "playable_consistent": 0}
     for wav in sorted(root.glob("violin_*.flac"), key=lambda p: int(p.stem.split("_")[1])):
         audio, sr = _audio(wav)
         out = stream_audio(stepper, audio, sr)
@@ -139,16 +150,23 @@ def real_phrases(stepper, root: Path, log=print) -> dict:
         v = r > 0
         good = v & (pitch > 0) & (np.abs(1200 * np.log2(np.maximum(pitch, 1e-9) / np.maximum(r, 1e-9))) < 50)
         cons = consistent(out.codes(), r)
+        ok = playable(r)
         per[wav.stem] = {"voiced_frames": int(v.sum()),
                          "raw_pitch_acc": round(float(good.sum() / max(v.sum(), 1)), 4),
-                         "consistency": round(float(cons[v].mean()) if v.any() else 0.0, 4)}
+                         "consistency": round(float(cons[v].mean()) if v.any() else 0.0, 4),
+                         "ceiling": round(float(ok.sum() / max(v.sum(), 1)), 4),
+                         "consistency_playable": round(float(cons[ok].mean()) if ok.any() else 0.0, 4)}
         tot["voiced"] += int(v.sum())
         tot["rpa"] += int(good.sum())
-        tot["consistency"] = tot.get("consistency", 0) + int(cons[v].sum())
+        tot["consistency"] += int(cons[v].sum())
+        tot["playable"] += int(ok.sum())
+        tot["playable_consistent"] += int(cons[ok].sum())
         log(f"real_phrases: {wav.stem}: {per[wav.stem]}")
     n = max(tot["voiced"], 1)
     return {"phrases": per, "voiced_frames": tot["voiced"], "raw_pitch_acc": round(tot["rpa"] / n, 4),
-            "consistency": round(tot.get("consistency", 0) / n, 4)}
+            "consistency": round(tot["consistency"] / n, 4), "playable_frames": tot["playable"],
+            "ceiling": round(tot["playable"] / n, 4),
+            "consistency_playable": round(tot["playable_consistent"] / max(tot["playable"], 1), 4)}
 
 
 # ----------------------------------------------------------------------------- plots
@@ -244,7 +262,8 @@ def main(argv=None) -> int:
           f"{rn['rule_string_acc']:.3f}); held out ({rn['n_held_out']}): {rn['held_out_string_acc']:.3f} "
           f"(rule {rn['held_out_rule_string_acc']:.3f})")
     print(f"real_audio: real phrases ({rp['voiced_frames']} voiced frames): raw pitch accuracy "
-          f"{rp['raw_pitch_acc']:.3f}, fingering-pitch consistency {rp['consistency']:.3f}")
+          f"{rp['raw_pitch_acc']:.3f}, fingering-pitch consistency {rp['consistency']:.3f} (its ceiling "
+          f"{rp['ceiling']:.3f}: the frames a violin can play; on those {rp['consistency_playable']:.3f})")
     if a.plot is not None:
         for p in plot(res, stepper, root / "coler2011_violin" / "violin_1.flac", a.plot):
             print(f"real_audio: wrote {p}")
