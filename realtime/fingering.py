@@ -71,6 +71,7 @@ class DecoderConfig:
     note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
+    smoothing_s: float = 0.0  # placements scored on posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
     strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand
@@ -79,7 +80,7 @@ class DecoderConfig:
 
     def __post_init__(self) -> None:
         for name in ("shift", "shift_per_st", "crossing", "hysteresis", "note_hysteresis_st", "hold_s",
-                     "min_note_s", "position_cost", "strain_cost"):
+                     "min_note_s", "smoothing_s", "position_cost", "strain_cost"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
@@ -117,6 +118,8 @@ class FingeringDecoder:
         self.cfg = config or DecoderConfig()
         self.hold_frames = int(round(self.cfg.hold_s * fps))
         self.min_note_frames = max(1, int(round(self.cfg.min_note_s * fps)))
+        # an exponential moving average of the posteriors, time constant smoothing_s (keep: the old share)
+        self._keep = math.exp(-1.0 / (self.cfg.smoothing_s * fps)) if self.cfg.smoothing_s > 0 else 0.0
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
         self._cands = {p: _candidates(p, self.cfg) for p in pitches}
         self._log_floor = math.log(self.cfg.posterior_floor)
@@ -126,7 +129,9 @@ class FingeringDecoder:
         self.note: int | None = None  # the heard note (MIDI)
         self._pending: int | None = None  # a new pitch heard for fewer than min_note_frames …
         self._pending_n = 0  # … this many frames so far
-        self.chosen: int | None = None  # the state emitted last while a note was heard
+        self.chosen: int | None = None  # the state emitted last while a note was heard …
+        self._chosen_for: int | None = None  # … for this note
+        self._avg: dict[str, np.ndarray] | None = None  # the averaged posteriors (smoothing_s > 0)
         self._prev: np.ndarray | None = None  # the previous note frame's candidate states …
         self._delta: np.ndarray | None = None  # … and their scores
         self._unheard = 0
@@ -138,7 +143,16 @@ class FingeringDecoder:
     def push(self, f0_hz: float, confidence: float,
              posteriors: dict[str, np.ndarray]) -> tuple[int, int, int]:
         """One frame → its (string, position, finger) codes (§4; "none" codes in silence)."""
-        ps = posteriors["string"]
+        ps, raw = posteriors["string"], posteriors
+        if self._keep:
+            if self._avg is None:
+                self._avg = {h: np.array(posteriors[h], np.float64) for h in FINGERING_HEADS}
+            else:
+                k = self._keep
+                for h, a in self._avg.items():
+                    a *= k
+                    a += (1.0 - k) * posteriors[h]
+            posteriors = self._avg
         note = self._heard_note(f0_hz, confidence)
         if note is None and int(np.argmax(ps)) == L.NONE["string"]:
             self.note, self.chosen, self._unheard = None, None, 0
@@ -150,8 +164,8 @@ class FingeringDecoder:
                 return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
             self.fallback += 1
             self.chosen = None
-            return (int(np.argmax(ps)), int(np.argmax(posteriors["position"])),
-                    int(np.argmax(posteriors["finger"])))
+            return (int(np.argmax(ps)), int(np.argmax(raw["position"])),
+                    int(np.argmax(raw["finger"])))
         self._unheard = 0
         if self._pending is not None and self.chosen is not None:  # a passing pitch: the note's fingering
             self.held += 1
@@ -201,11 +215,11 @@ class FingeringDecoder:
         delta = delta - delta.max()
         self._prev, self._delta = states, delta
         best = int(states[int(np.argmax(delta))])
-        if self.chosen is not None:
+        if self.chosen is not None and self._chosen_for == note:  # the hysteresis holds within a note
             at = np.flatnonzero(states == self.chosen)
             if at.size and delta[at[0]] >= -cfg.hysteresis:
                 return self.chosen
-        self.chosen = best
+        self.chosen, self._chosen_for = best, note
         return best
 
 

@@ -96,6 +96,19 @@ def test_passing_pitches_shorter_than_the_minimum_note_do_not_change_the_fingeri
     assert sum(a != b for a, b in zip(got0, got0[1:], strict=False)) >= 3
 
 
+def test_smoothed_posteriors_keep_one_frames_flicker_from_choosing_the_string():
+    # D5 clearly on the A string, then E5 whose first decoded frame hears the D string (a flicker),
+    # and no preference after: the frame's posteriors put E5 on the D string, averaged ones keep the A
+    k = FingeringDecoder(FPS).min_note_frames
+    frames = [(hz(74), 0.9, post(L.A, 0, sharp=0.9))] * 30 + [(hz(76), 0.9, post())] * (k - 1)
+    frames += [(hz(76), 0.9, post(L.D, 3, sharp=0.99))] + [(hz(76), 0.9, post())] * 10
+    raw = run(FingeringDecoder(FPS), frames)
+    avg = run(FingeringDecoder(FPS, DecoderConfig(smoothing_s=0.25)), frames)
+    assert raw[30 + k - 1][0] == L.D and {g[0] for g in avg} == {L.A}
+    assert all(76 in FG.pitches_of(*g) for g in raw[30 + k - 1:] + avg[30 + k - 1:])
+    assert avg[-1] == (L.A, 0, 4)  # the little finger: another note is another placement, no hysteresis
+
+
 def test_the_string_follows_the_network_among_the_placements_of_the_note():
     # D5 (74) on the D string (4th position, 3rd finger area) vs the A string (1st position, ring)
     for string in (L.A, L.D, L.G):
