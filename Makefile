@@ -21,7 +21,7 @@ APT_PACKAGES := fluidsynth libfluidsynth3 fluid-soundfont-gm timgm6mb-soundfont 
 	musescore-general-soundfont-small libsndfile1 ffmpeg libportaudio2 jackd2 liblo-tools puredata-core \
 	chromium
 
-.PHONY: setup system-deps demo test lint clean data model fetch-data data-source
+.PHONY: setup system-deps demo test lint clean data held-out-data model fetch-data data-source
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -70,7 +70,9 @@ data-source:
 # The default model from nothing: every run, the evaluation, the export; shipped to models/pretrained.
 model: setup data-source
 	@[ -d data/full/train ] || $(MAKE) data
-	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained --real $(DATA)/real
+	@[ -f data/held_out_timbre/summary.json ] || $(MAKE) held-out-data
+	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained --real $(DATA)/real \
+		--held-out-timbre data/held_out_timbre
 
 # The full training set: every YTVF and TNUA piece and 200 music21 tunes; FluidSynth, built-in and real
 # sampled violin sounds, through real rooms.
@@ -79,6 +81,12 @@ data: system-deps setup data-source
 	 run make fetch-data, or pass DATA=/path/to/data"; exit 1; }
 	$(PY) -m offline_train.dataset.build --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
 		--real $(DATA)/real --out data/full --renderer mixed --seed 0
+
+# The held-out-timbre test set: the test split's pieces played by the sampler from the held-out real
+# notes only, in the held-out real rooms only (the shipped model is measured on it).
+held-out-data: system-deps setup data-source
+	$(PY) -m offline_train.dataset.build --ytvf $(DATA)/ytvf --tnua $(DATA)/tnua --music21 200 \
+		--real $(DATA)/real --out data/held_out_timbre --seed 0 --held-out-timbre
 
 test: system-deps setup data-source
 	SYNCVIOLIN_DATA=$(abspath $(DATA)) SYNCVIOLIN_DATA_FROM="$(DATA_FROM)" $(PY) -m pytest -q

@@ -14,8 +14,10 @@ float32 (``default-fp32.onnx``, equal to the torch model) and with int8
 weights (``default.onnx``, the engine's default: 4× smaller, about twice as
 fast a step), and ``offline_train.evaluation.evaluate`` on the test split (all sources,
 and YTVF alone), both files evaluated beside the runs as the engine streams
-them. ``--ship DIR`` copies the two model files, the evaluation JSON and a
-Markdown summary there (``models/pretrained`` for the shipped default). ``--jobs``
+them. The int8 file is then measured on real audio (:mod:`offline_train.evaluation.real_audio`, the real
+notes and phrases) and on the held-out timbre (:mod:`offline_train.evaluation.held_out_timbre`, on the
+``--held-out-timbre`` build when it is there). ``--ship DIR`` copies the two model files, the evaluation
+JSON and a Markdown summary there (``models/pretrained`` for the shipped default). ``--jobs``
 runs that many trainings at once, each on ``--threads`` torch threads. A run
 whose checkpoints already exist is kept (delete its folder to retrain).
 """
@@ -113,6 +115,25 @@ def real_md(res: dict) -> str:
             f"| … fingering–pitch consistency (±1 semitone) | {rp['consistency']:.3f} | – |\n\n")
 
 
+def held_out_md(res: dict) -> str:
+    """The held-out-timbre figures (:mod:`offline_train.evaluation.held_out_timbre`) for the model card."""
+    p, g = res["pooled"], res["goals"]
+    fa, q = p["frame_acc"], p["change_ratio"]
+    rows = "".join(f"| {h} | {fa['engine'][h]:.3f} | {fa['network'][h]:.3f} | {fa['rule'][h]:.3f} | "
+                   f"≥ {g['accuracy'][h]['target']:.3f} | {q['engine'][h]:.2f}× "
+                   f"(≤ {g['change'][h]['max']}×) |\n"
+                   for h in g["accuracy"])
+    bow = fa["engine"]["bow"]
+    return ("## The held-out timbre (`default.eval.json`: `held_out_timbre`)\n\n"
+            f"{p['takes']} test takes, {p['minutes']:.0f} min, played by the sampler from the held-out real "
+            "notes in the held-out real rooms; frame accuracy on labelled frames, and the emitted codes' "
+            "change rate against the labels'.\n\n"
+            "| head | the engine | the network's argmax | the pitch rule | goal (rule + 0.10) | changes |\n"
+            "|---|---|---|---|---|---|\n" + rows
+            + f"| bow | {bow:.3f} | {fa['network']['bow']:.3f} | {fa['rule']['bow']:.3f} | – | "
+              f"{q['engine']['bow']:.2f}× |\n\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_train.pipeline",
                                  description=__doc__.split("\n\n")[0])
@@ -133,6 +154,9 @@ def main(argv=None) -> int:
     ap.add_argument("--real", type=Path, default=None,
                     help="the real recordings (iowa_violin/, coler2011_violin/) the shipped file is measured "
                          "on (default ../shared/data/real, else data/sources/real; skipped when absent)")
+    ap.add_argument("--held-out-timbre", type=Path, default=Path("data/held_out_timbre"),
+                    help="the held-out-timbre build the shipped file is measured on "
+                         "(offline_train.dataset.build --held-out-timbre; skipped when absent)")
     a = ap.parse_args(argv)
     if not (a.data / "train").is_dir():
         ap.error(f"{a.data}: no train/ folder; build the data first (make data)")
@@ -172,6 +196,17 @@ def main(argv=None) -> int:
         real_res = json.loads((a.runs / "real" / "real_audio.json").read_text())
     else:
         print(f"pipeline: no real recordings at {real}: the real-audio measurement is skipped", flush=True)
+    hot_res = None
+    if (a.held_out_timbre / "summary.json").is_file():
+        out = a.runs / "held_out_timbre.json"
+        print(f"pipeline: the engine on the held-out timbre ({a.held_out_timbre}) → {out}", flush=True)
+        subprocess.check_call(_py("offline_train.evaluation.held_out_timbre",
+                                  "--data", str(a.held_out_timbre), "--model", str(a.runs / "default.onnx"),
+                                  "--jobs", str(max(1, a.jobs)), "--out", str(out)))
+        hot_res = {k: v for k, v in json.loads(out.read_text()).items() if k != "per_take"}
+    else:
+        print(f"pipeline: no held-out-timbre build at {a.held_out_timbre}: that measurement is skipped",
+              flush=True)
     timing = {"train_wall_s": round(train_wall, 1), "jobs": a.jobs, "threads": a.threads, "steps": a.steps,
               "bf_steps": a.bf_steps, "bf_schedule": a.bf_schedule,
               "run_s": {k: round(v, 1) for k, v in secs.items()},
@@ -185,6 +220,8 @@ def main(argv=None) -> int:
         ev = json.loads((a.runs / "eval-ytvf" / "eval.json").read_text())
         if real_res is not None:
             ev["real_audio"] = real_res
+        if hot_res is not None:
+            ev["held_out_timbre"] = hot_res
         (a.ship / "default.eval.json").write_text(json.dumps(ev, indent=1))
         shutil.copy(a.runs / "eval" / "eval.json", a.ship / "default.eval-all.json")
         md = (a.runs / "eval" / "eval.md").read_text()
@@ -196,6 +233,7 @@ def main(argv=None) -> int:
             + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread).\n\n"
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
             + (real_md(real_res) if real_res is not None else "")
+            + (held_out_md(hot_res) if hot_res is not None else "")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"
             f"## Every test piece: YTVF, TNUA, music21 (`default.eval-all.json`)\n\n{md}\n")
         print(f"pipeline: shipped {', '.join(MODEL_FILES)}, default.eval.json, default.eval.md to {a.ship}",

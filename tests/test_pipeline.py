@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA
 from test_evaluate import make_take
+from test_held_out_timbre import held_out_build  # noqa: F401 (a fixture)
 
 from offline_train import pipeline as PL
 from realtime.stepper import Stepper
@@ -26,13 +27,14 @@ def ytvf_tiny(tmp_path_factory):
     return root
 
 
-def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
+def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, held_out_build, tmp_path):  # noqa: F811
     runs, ship = tmp_path / "runs", tmp_path / "ship"
     real = SHARED_DATA / "real"
     has_real = (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir()
     assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--bf-steps", "6",
                     "--val-every", "4", "--jobs", "2", "--ship", str(ship),
-                    "--real", str(real if has_real else tmp_path / "no-real")]) == 0
+                    "--real", str(real if has_real else tmp_path / "no-real"),
+                    "--held-out-timbre", str(held_out_build)]) == 0
     for name, _ in PL.RUNS:
         assert (runs / name / "motion.pt").exists(), name
     args = json.loads((runs / "causal" / "config.json").read_text())["args"]
@@ -58,8 +60,14 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, tmp_path):
         rn, rp = shipped["real_audio"]["real_notes"], shipped["real_audio"]["real_phrases"]
         assert rn["n"] == 58 and rn["n_held_out"] == 19 and 0 <= rn["string_acc"] <= 1
         assert rp["voiced_frames"] > 2000 and rp["raw_pitch_acc"] > 0.85  # the tracker needs no training
+    # and on the held-out timbre, as the engine streams it
+    hot = shipped["held_out_timbre"]
+    assert hot["pooled"]["takes"] == 3 and "per_take" not in hot and set(hot["goals"]["accuracy"]) == {
+        "string", "position", "finger"}
+    assert "## The held-out timbre" in md and "| string |" in md
     assert "--bf-steps 6 --bf-schedule cosine --bow-weight 3" in md and "default.onnx (model file)" in md
     timing = json.loads((runs / "timing.json").read_text())
     assert timing["steps"] == 4 and set(timing["run_s"]) == {n for n, _ in PL.RUNS}
     # a second call keeps what is trained
-    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--jobs", "1"]) == 0
+    assert PL.main(["--data", str(ytvf_tiny), "--runs", str(runs), "--steps", "4", "--jobs", "1",
+                    "--held-out-timbre", str(tmp_path / "none")]) == 0
