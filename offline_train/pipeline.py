@@ -112,7 +112,10 @@ def real_md(res: dict) -> str:
             f"{rn['held_out_rule_string_acc']:.3f} |\n"
             f"| Coler2011 phrases ({rp['voiced_frames']} voiced frames): raw pitch accuracy | "
             f"{rp['raw_pitch_acc']:.3f} | – |\n"
-            f"| … fingering–pitch consistency (±1 semitone) | {rp['consistency']:.3f} | – |\n\n")
+            f"| … fingering–pitch consistency (±1 semitone) | {rp['consistency']:.3f} | – |\n"
+            f"| … its ceiling: the voiced frames a violin (standard tuning) can play | "
+            f"{rp['ceiling']:.3f} | – |\n"
+            f"| … consistency on those frames | {rp['consistency_playable']:.3f} | – |\n\n")
 
 
 def held_out_md(res: dict) -> str:

@@ -38,6 +38,9 @@ def test_the_reference_is_put_on_the_engine_grid_and_consistency_allows_a_semito
     assert RA.consistent(c, f).tolist() == [True, False, False, False]
     assert RA.consistent(codes(L.A, 0, 1), np.array([466.2])).tolist() == [True]  # B♭4 ± 1 ∋ B4
     assert RA.consistent(codes(L.A, 0, 1), np.array([0.0])).tolist() == [False]
+    # a frame is playable when its nearest semitone ± 1 reaches open G (G3) … G7
+    f = 440.0 * 2 ** ((np.array([54.0, 53.4, 52.0, 55.0, 104.0, 105.0]) - 69) / 12)
+    assert RA.playable(np.r_[f, 0.0]).tolist() == [True, False, False, True, True, False, False]
 
 
 def test_the_shipped_model_on_real_notes_and_a_real_phrase(tmp_path):
@@ -51,8 +54,12 @@ def test_the_shipped_model_on_real_notes_and_a_real_phrase(tmp_path):
     assert rn["n"] == 58 and rn["n_held_out"] == 19 and len(rn["notes"]) == 58
     assert sum(sum(row.values()) for row in rn["confusion"].values()) == 58
     # the tracker hears the real phrases (measured 0.951 pooled); the decoded fingering plays the note on
-    # most voiced frames (0.838 pooled, 0.80–0.98 per phrase; violin_4 lies below the violin's open G,
-    # where no fingering can)
-    assert rp["raw_pitch_acc"] > 0.88 and rp["consistency"] > 0.75
-    assert all(p["consistency"] > 0.75 for name, p in rp["phrases"].items() if name != "violin_4")
+    # most voiced frames (0.91 pooled); a third of violin_4 (E3) lies over a semitone below the violin's
+    # open G, where no fingering can: the ceiling; on the playable frames 0.97 (0.95–0.99 per phrase)
+    assert rp["raw_pitch_acc"] > 0.88 and rp["consistency"] > 0.85
+    assert 0.93 < rp["ceiling"] < 0.95 and rp["phrases"]["violin_4"]["ceiling"] < 0.7
+    assert all(p["ceiling"] == 1.0 for name, p in rp["phrases"].items() if name != "violin_4")
+    assert rp["playable_frames"] == round(rp["ceiling"] * rp["voiced_frames"])
+    assert rp["consistency_playable"] > 0.9
+    assert all(p["consistency_playable"] > 0.85 for p in rp["phrases"].values())
     assert (out / "real_notes_confusion.png").stat().st_size > 10_000 and (out / "real_phrase.png").is_file()
