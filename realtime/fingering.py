@@ -22,7 +22,8 @@ the violin (open G to the top of the E string, and up to a semitone below the op
 G: mains hum, room tone and most noise are not heard).
 Where none is heard:
 
-- *silence* (the network's "none" for the string is the likeliest): "none" on every head;
+- *silence* (the network's "none" for the string is the likeliest): "none" on every head, after the
+  last note's fingering is held for :attr:`DecoderConfig.release_s` (a bow change's gap is no rest);
 - *playing but unheard* (an attack before the tracker locks, a noisy bow change): the last decoded
   fingering is held for :attr:`DecoderConfig.hold_s`, then the network's own answer per head;
 - *a double stop*: the tracker hears one pitch (usually the upper or louder note), and the
@@ -70,6 +71,7 @@ class DecoderConfig:
     hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
     note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
+    release_s: float = 0.0  # silence after a note: its fingering is held this long before "none"
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
     smoothing_s: float = 0.0  # placements scored on posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
@@ -80,7 +82,7 @@ class DecoderConfig:
 
     def __post_init__(self) -> None:
         for name in ("shift", "shift_per_st", "crossing", "hysteresis", "note_hysteresis_st", "hold_s",
-                     "min_note_s", "smoothing_s", "position_cost", "strain_cost"):
+                     "release_s", "min_note_s", "smoothing_s", "position_cost", "strain_cost"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
@@ -117,6 +119,7 @@ class FingeringDecoder:
     def __init__(self, fps: float, config: DecoderConfig | None = None) -> None:
         self.cfg = config or DecoderConfig()
         self.hold_frames = int(round(self.cfg.hold_s * fps))
+        self.release_frames = int(round(self.cfg.release_s * fps))
         self.min_note_frames = max(1, int(round(self.cfg.min_note_s * fps)))
         # an exponential moving average of the posteriors, time constant smoothing_s (keep: the old share)
         self._keep = math.exp(-1.0 / (self.cfg.smoothing_s * fps)) if self.cfg.smoothing_s > 0 else 0.0
@@ -154,14 +157,16 @@ class FingeringDecoder:
                     a += (1.0 - k) * posteriors[h]
             posteriors = self._avg
         note = self._heard_note(f0_hz, confidence)
-        if note is None and int(np.argmax(ps)) == L.NONE["string"]:
-            self.note, self.chosen, self._unheard = None, None, 0
-            return L.NONE["string"], L.NONE["position"], L.NONE["finger"]
         if note is None:
             self._unheard += 1
-            if self.chosen is not None and self._unheard <= self.hold_frames:
+            silent = int(np.argmax(ps)) == L.NONE["string"]
+            limit = self.release_frames if silent else self.hold_frames
+            if self.chosen is not None and self._unheard <= limit:
                 self.held += 1
                 return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
+            if silent:
+                self.note, self.chosen = None, None
+                return L.NONE["string"], L.NONE["position"], L.NONE["finger"]
             self.fallback += 1
             self.chosen = None
             return (int(np.argmax(ps)), int(np.argmax(raw["position"])),

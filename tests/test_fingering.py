@@ -161,6 +161,18 @@ def test_unheard_frames_while_playing_hold_then_fall_back_and_silence_is_none():
     assert (dec.held, dec.fallback, dec.decoded) == (6, 4, 5)
 
 
+def test_a_release_holds_the_fingering_through_a_short_silence_then_none():
+    none = (L.NONE["string"], L.NONE["position"], L.NONE["finger"])
+    frames = [(hz(71), 0.9, post(L.A, 0, 1))] * 5 + [(0.0, 0.0, silent())] * 6
+    dec = FingeringDecoder(FPS, DecoderConfig(release_s=0.05))  # 3 frames
+    got = run(dec, frames)
+    assert got[5:8] == [got[4]] * 3 and got[8:] == [none] * 3 and dec.held == 3
+    # a bow change: a 2-frame gap keeps the fingering, and the note goes on without a change
+    got = run(FingeringDecoder(FPS, DecoderConfig(release_s=0.05)), frames[:7] + frames[:5])
+    assert len(set(got)) == 1
+    assert run(FingeringDecoder(FPS), frames)[5:] == [none] * 6  # the default: none at once
+
+
 def test_low_confidence_and_pitches_off_the_violin_are_not_heard():
     dec = FingeringDecoder(FPS)
     none = (L.NONE["string"], L.NONE["position"], L.NONE["finger"])
