@@ -13,13 +13,18 @@ violinist or a fingering HMM would:
 - **hysteresis**: the heard note changes only when the pitch leaves it by more than half a semitone
   plus :attr:`DecoderConfig.note_hysteresis_st` (vibrato does not change the note) and stays on the new
   note for :attr:`DecoderConfig.min_note_s` (a glide's passing pitches and an attack's scratch are not
-  notes: each would force a string that can play it); within a note another placement takes over only
-  when its score is :attr:`DecoderConfig.hysteresis` better.
+  notes: each would force a string that can play it), or :attr:`DecoderConfig.harmonic_min_note_s` for a
+  leap of an octave, a twelfth or two octaves (where a tracker locks on a harmonic for a moment); within
+  a note another placement takes over only when its score is :attr:`DecoderConfig.hysteresis` better;
+- **harmonic relatives** (when :attr:`DecoderConfig.harmonic_cost` is finite): a tracker in a reverberant
+  room, or on a strong second harmonic, hears a note an octave, a twelfth or two octaves below what
+  sounds, or an octave above; the placements of those notes are candidates too, at that extra cost, so
+  that where the network clearly hears another register it is believed.
 
-So the emitted fingering always plays the heard note, and it changes with the notes, not with every
-flicker of the posteriors. A pitch is *heard* when the tracker is confident and the pitch lies on
-the violin (open G to the top of the E string, and up to a semitone below the open G, heard as the open
-G: mains hum, room tone and most noise are not heard).
+So the emitted fingering always plays the heard note (or, with harmonic relatives, one of those), and
+it changes with the notes, not with every flicker of the posteriors. A pitch is *heard* when the
+tracker is confident and the pitch lies on the violin (open G to the top of the E string, and up to a
+semitone below the open G, heard as the open G: mains hum, room tone and most noise are not heard).
 Where none is heard:
 
 - *silence* (the network's "none" for the string is the likeliest): "none" on every head, after the
@@ -47,6 +52,9 @@ from models.modelfile import FINGERING_DIM, FINGERING_HEADS
 #: the open G is heard as the open G, the only placement within a semitone of it: a violin tuned low (at
 #: baroque pitch, or with a slack G string) plays its open G there
 LOW_G_FROM = L.VIOLIN_LOWEST_MIDI - 1.4
+#: leaps a pitch tracker makes when it locks on a harmonic or a subharmonic (2nd, 3rd, 4th): octave, twelfth,
+#: two octaves, in semitones
+HARMONIC_LEAPS = frozenset((12, 19, 24))
 N_STATES = FG.N_STRINGS * L.N_POSITIONS * FG.N_FINGERS  # every (string, position, finger)
 _OFFSET = {h: sum(L.N_CLASSES[g] for g in FINGERING_HEADS[:i]) for i, h in enumerate(FINGERING_HEADS)}
 
@@ -73,6 +81,8 @@ class DecoderConfig:
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
     release_s: float = 0.0  # silence after a note: its fingering is held this long before "none"
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
+    harmonic_min_note_s: float = 0.05  # … this long when it lies an octave, a twelfth or two octaves away
+    harmonic_cost: float = math.inf  # placements of notes a tracker hears as this one cost this (inf: none)
     smoothing_s: float = 0.0  # placements scored on posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
@@ -82,10 +92,14 @@ class DecoderConfig:
 
     def __post_init__(self) -> None:
         for name in ("shift", "shift_per_st", "crossing", "hysteresis", "note_hysteresis_st", "hold_s",
-                     "release_s", "min_note_s", "smoothing_s", "position_cost", "strain_cost"):
+                     "release_s", "min_note_s", "harmonic_min_note_s", "smoothing_s", "position_cost",
+                     "strain_cost"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"decoder {name} must be a finite number >= 0, got {v!r}")
+        if math.isnan(self.harmonic_cost) or self.harmonic_cost < 0:
+            raise ValueError(f"decoder harmonic_cost must be a number >= 0 (inf: off), "
+                             f"got {self.harmonic_cost!r}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"decoder min_confidence must be in [0, 1], got {self.min_confidence!r}")
         if not 0 < self.posterior_floor < 1:
@@ -108,6 +122,27 @@ def _candidates(pitch: int, cfg: DecoderConfig) -> tuple[np.ndarray, np.ndarray]
     return np.array(idx, dtype=np.int64), np.array(cost, dtype=np.float64)
 
 
+#: the pitches a tracker that locks on a harmonic or a subharmonic hears instead of the note, as
+#: (note − heard) semitones: it heard the 2nd, 3rd or 4th subharmonic, or the 2nd harmonic
+RELATIVES = (12, 19, 24, -12)
+
+
+def _with_relatives(pitch: int, base: dict, cost: float) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates of ``pitch`` and, at ``cost`` more (none when inf), those of the notes a tracker hears
+    as ``pitch`` (:data:`RELATIVES`); a state twice, at its lower cost."""
+    states, prior = base[pitch]
+    if not math.isfinite(cost):
+        return states, prior
+    best: dict[int, float] = {}
+    for q, extra in [(pitch, 0.0)] + [(pitch + d, cost) for d in RELATIVES]:
+        if q in base:
+            for st, c in zip(*base[q], strict=True):
+                st, c = int(st), float(c) + extra
+                if c < best.get(st, math.inf):
+                    best[st] = c
+    return np.array(list(best), np.int64), np.array(list(best.values()), np.float64)
+
+
 class FingeringDecoder:
     """Per frame: the heard pitch and the network's posteriors → the (string, position, finger) played.
 
@@ -121,10 +156,12 @@ class FingeringDecoder:
         self.hold_frames = int(round(self.cfg.hold_s * fps))
         self.release_frames = int(round(self.cfg.release_s * fps))
         self.min_note_frames = max(1, int(round(self.cfg.min_note_s * fps)))
+        self.harmonic_min_note_frames = max(1, int(round(self.cfg.harmonic_min_note_s * fps)))
         # an exponential moving average of the posteriors, time constant smoothing_s (keep: the old share)
         self._keep = math.exp(-1.0 / (self.cfg.smoothing_s * fps)) if self.cfg.smoothing_s > 0 else 0.0
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
-        self._cands = {p: _candidates(p, self.cfg) for p in pitches}
+        base = {p: _candidates(p, self.cfg) for p in pitches}
+        self._cands = {p: _with_relatives(p, base, self.cfg.harmonic_cost) for p in pitches}
         self._log_floor = math.log(self.cfg.posterior_floor)
         self.reset()
 
@@ -196,7 +233,9 @@ class FingeringDecoder:
                 self._pending_n += 1
             else:
                 self._pending, self._pending_n = new, 1
-            if self._pending_n >= self.min_note_frames:
+            leap = abs(new - self.note) in HARMONIC_LEAPS
+            need = self.harmonic_min_note_frames if leap else self.min_note_frames
+            if self._pending_n >= need:
                 self.note, self._pending = new, None
         else:
             self._pending = None

@@ -109,6 +109,21 @@ def test_smoothed_posteriors_keep_one_frames_flicker_from_choosing_the_string():
     assert avg[-1] == (L.A, 0, 4)  # the little finger: another note is another placement, no hysteresis
 
 
+def test_harmonic_relatives_believe_the_network_where_it_hears_another_register():
+    # a tracker in a reverberant room hears D5 as G3, a twelfth below; the network clearly hears the A
+    # string in 1st position, 3rd finger (D5)
+    frames = [(hz(55), 0.9, post(L.A, 0, 3, sharp=0.95))] * 10
+    off = run(FingeringDecoder(FPS), frames)
+    on = run(FingeringDecoder(FPS, DecoderConfig(harmonic_cost=2.0)), frames)
+    assert all(55 in FG.pitches_of(*g) for g in off) and {g[0] for g in off} == {L.G}
+    assert set(on) == {(L.A, 0, 3)} and 74 in FG.pitches_of(*on[0])
+    # where the network is unsure, the heard note stands
+    unsure = run(FingeringDecoder(FPS, DecoderConfig(harmonic_cost=2.0)), [(hz(55), 0.9, post())] * 10)
+    assert all(55 in FG.pitches_of(*g) for g in unsure)
+    with pytest.raises(ValueError, match="harmonic_cost"):
+        DecoderConfig(harmonic_cost=math.nan)
+
+
 def test_the_string_follows_the_network_among_the_placements_of_the_note():
     # D5 (74) on the D string (4th position, 3rd finger area) vs the A string (1st position, ring)
     for string in (L.A, L.D, L.G):

@@ -37,8 +37,9 @@ from .held_out_timbre import GOAL_HEADS, decoder_config, pool, score_codes
 CACHE_VERSION = 1
 
 
-def stream_take(path: Path, stepper, seconds: float | None = None) -> dict:
-    """One take streamed through the engine: what the decoder reads, the labels, and the rule's answer."""
+def stream_take(path: Path, stepper, seconds: float | None = None, rule: bool = True) -> dict:
+    """One take streamed through the engine: what the decoder reads, the labels, and (``rule``) the rule's
+    answer (pYIN over the take: 0.4 CPU s per s of audio, twenty times the engine)."""
     from offline_train.training.data import load_take
 
     from .evaluate import EvalError, pitch_lowest_position, stream_model_file
@@ -59,8 +60,9 @@ def stream_take(path: Path, stepper, seconds: float | None = None) -> dict:
     notes = take.notes if take.notes is not None else np.zeros((0, 10))
     rec = {"name": take.name, "source": source, "fps": take.fps, "labels": np.asarray(take.labels, np.int8),
            "notes": np.asarray(notes), "pitch_hz": out.pitch_hz.astype(np.float32),
-           "confidence": out.pitch_confidence.astype(np.float32), "engine": out.codes().astype(np.int8),
-           "rule": pitch_lowest_position(audio, sr, n, take.fps, mel=mel[:n]).astype(np.int8)}
+           "confidence": out.pitch_confidence.astype(np.float32), "engine": out.codes().astype(np.int8)}
+    if rule:
+        rec["rule"] = pitch_lowest_position(audio, sr, n, take.fps, mel=mel[:n]).astype(np.int8)
     for h in L.HEADS:
         rec[f"post_{h}"] = out.posteriors[h].astype(np.float32)
     return rec
@@ -86,10 +88,11 @@ def replay(rec: dict, decoder=None) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the cache
-def _cache_key(model: Path, files: list[Path], seconds: float | None) -> str:
+def _cache_key(model: Path, files: list[Path], seconds: float | None, rule: bool = True) -> str:
     st = Path(model).stat()
     return json.dumps({"v": CACHE_VERSION, "model": str(Path(model).resolve()), "size": st.st_size,
-                       "mtime": int(st.st_mtime), "takes": [f.name for f in files], "seconds": seconds})
+                       "mtime": int(st.st_mtime), "takes": [f.name for f in files], "seconds": seconds,
+                       "rule": rule})
 
 
 def save_cache(path: Path, key: str, recs: list[dict]) -> None:
@@ -130,27 +133,27 @@ def _open(model: str) -> None:
     _STEPPER = open_model_file(Path(model), 60)
 
 
-def _stream_path(args: tuple[str, float | None]) -> dict:
-    return stream_take(Path(args[0]), _STEPPER, args[1])
+def _stream_path(args: tuple[str, float | None, bool]) -> dict:
+    return stream_take(Path(args[0]), _STEPPER, args[1], args[2])
 
 
 def stream_all(data: Path, model: Path, *, split: str, cache: Path, jobs: int = 1, limit: int | None = None,
-               seconds: float | None = None, log=print) -> list[dict]:
-    """Every take of ``data/split`` streamed once (the first ``limit``, ``seconds`` of each), from
-    ``cache`` when it holds them."""
+               seconds: float | None = None, rule: bool = True, log=print) -> list[dict]:
+    """Every take of ``data/split`` streamed once (the first ``limit``, ``seconds`` of each; the rule's
+    answer beside it when ``rule``), from ``cache`` when it holds them."""
     from .evaluate import EvalError
 
     files = sorted((Path(data) / split).glob("*.npz"))[:limit]
     if not files:
         raise EvalError(f"no {split} takes in {data}")
-    key = _cache_key(model, files, seconds)
+    key = _cache_key(model, files, seconds, rule)
     recs = load_cache(cache, key)
     if recs is not None:
         log(f"decoder_tuning: {len(recs)} takes from {cache}")
         return recs
     t0 = time.perf_counter()
     _open(str(model))
-    items = [(str(f), seconds) for f in files]
+    items = [(str(f), seconds, rule) for f in files]
     recs = []
     if jobs <= 1:
         it = map(_stream_path, items)
@@ -192,7 +195,10 @@ def score_setting(recs: list[dict], settings: dict[str, str]) -> dict:
     records = []
     for r in recs:
         notes = r["notes"] if len(r["notes"]) else None
-        rec = score_codes(r["labels"], notes, r["fps"], {"engine": replay(r, cfg), "rule": r["rule"]})
+        answers = {"engine": replay(r, cfg)}
+        if "rule" in r:
+            answers["rule"] = r["rule"]
+        rec = score_codes(r["labels"], notes, r["fps"], answers)
         records.append({"name": r["name"], "source": r["source"], **rec})
     return pool(records)
 
@@ -201,7 +207,7 @@ def summary_row(settings: dict, p: dict) -> dict:
     fa, q = p["frame_acc"], p["change_ratio"]
     return {"settings": settings,
             "frame_acc": {h: fa["engine"][h] for h in GOAL_HEADS},
-            "rule_frame_acc": {h: fa["rule"][h] for h in GOAL_HEADS},
+            "rule_frame_acc": {h: fa["rule"][h] for h in GOAL_HEADS} if "rule" in fa else None,
             "note_acc": {h: p["note_acc"]["engine"][h] for h in GOAL_HEADS},
             "change_ratio": {h: q["engine"][h] for h in GOAL_HEADS}}
 
@@ -219,6 +225,8 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", nargs="*", default=[], metavar="NAME=V1,V2",
                     help="decoder settings to try (realtime.fingering.DecoderConfig fields); every "
                          "combination; none: the engine's default alone")
+    ap.add_argument("--no-rule", action="store_true",
+                    help="leave the pitch rule out (its pYIN costs twenty times the engine)")
     ap.add_argument("--out", type=Path, default=None, help="JSON of every setting's figures")
     a = ap.parse_args(argv)
     from .evaluate import EvalError
@@ -229,7 +237,7 @@ def main(argv=None) -> int:
         for g in grid:
             decoder_config(g)  # every setting checked before the streaming
         recs = stream_all(a.data, a.model, split=a.split, cache=a.cache, jobs=a.jobs, limit=a.limit,
-                          seconds=a.seconds, log=log)
+                          seconds=a.seconds, rule=not a.no_rule, log=log)
     except (EvalError, ValueError) as e:
         print(f"decoder_tuning: error: {e}", file=sys.stderr)
         return 2
@@ -245,7 +253,8 @@ def main(argv=None) -> int:
         print(f"  {name:<44} " + " ".join(f"{row['frame_acc'][h]:>8.3f}" for h in GOAL_HEADS) + "  "
               + " ".join(f"{row['change_ratio'][h]:>8.2f}" for h in GOAL_HEADS), flush=True)
     r0 = rows[0]["rule_frame_acc"]
-    print("  rule (lowest position)" + " " * 23 + " ".join(f"{r0[h]:>8.3f}" for h in GOAL_HEADS))
+    if r0 is not None:
+        print("  rule (lowest position)" + " " * 23 + " ".join(f"{r0[h]:>8.3f}" for h in GOAL_HEADS))
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"data": str(a.data / a.split), "model": str(a.model), "takes": len(recs),
