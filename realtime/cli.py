@@ -214,12 +214,15 @@ def make_viewer(a):
     """The in-engine browser view of --view, started (or None)."""
     if getattr(a, "view", None) is None:
         return None
-    from .viewer import ViewerServer, parse_hostport
+    from .viewer import ViewerServer, exposure_warning, parse_hostport
 
     v = ViewerServer(*parse_hostport(a.view, "--view"),
                      hint="no frames from the engine (file ended? input stopped?)")
     v.start()
     print(f"syncviolin: view at {v.url}", file=sys.stderr)
+    warning = exposure_warning(v.host, v.port)
+    if warning:
+        print(warning, file=sys.stderr)
     return v
 
 

@@ -125,17 +125,90 @@ def test_pages_and_skeleton(viewer):
         sk = json.load(r)
     assert sk["names"] == list(S.NAMES) and sk["parents"] == S.PARENTS.tolist()
     assert sk["heads"] == list(L.HEADS) and sk["classes"]["string"] == list(L.CLASSES["string"])
-    for bad in ("static/../server.py", "static/%2e%2e/server.py", "nope"):
+    for bad, code in (("static/../server.py", 403), ("static/%2e%2e/server.py", 403), ("nope", 404)):
         with pytest.raises(urllib.error.HTTPError) as e:
             urllib.request.urlopen(viewer.url + bad, timeout=5)
-        assert e.value.code == 404
+        assert e.value.code == code
+
+
+def raw_get(port: int, target: str) -> tuple[int, bytes]:
+    """GET ``target`` sent as written (no client-side normalising or quoting) → (status, body)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(f"GET {target} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n".encode("latin-1"))
+        data = b""
+        while chunk := s.recv(65536):
+            data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+# what the traversal attempts could leak: files next to static/, in the repository, and the system's
+SECRETS = [Path(__file__).resolve().parents[1] / "realtime" / "viewer" / "server.py",
+           Path(__file__).resolve().parents[1] / "pyproject.toml", Path("/etc/passwd")]
+
+
+@pytest.mark.parametrize("target", [
+    "/static/../server.py", "/static/%2e%2e/server.py", "/static/%2E%2E%2Fserver.py",
+    "/static/..%2fserver.py", "/static/..%5cserver.py", "/static/%2e%2e%2f%2e%2e%2fpyproject.toml",
+    "/%2e%2e/", "/..%2f",
+    "/%2e%2e/%2e%2e/pyproject.toml", "/static/%2e%2e/%2e%2e/%2e%2e/pyproject.toml", "/static//etc/passwd",
+    "/static/%2fetc%2fpasswd", "//etc/passwd", "/etc/passwd", "/static/viewer.js%00.txt",
+    "/static/....//server.py", "/static/.%2e/server.py", "http://127.0.0.1/etc/passwd",
+    "/static/%252e%252e/server.py", "/static/..\\server.py", "/static/", "/static/.",
+])
+def test_http_refuses_paths_outside_its_assets(viewer, target):
+    """Encoded and plain ``..``, absolute paths, backslashes, NULs: 403 or 404, and nothing of a file."""
+    status, body = raw_get(viewer.port, target)
+    assert status in (403, 404), (target, status)
+    assert body in (b"forbidden\n", b"not found\n")
+    for p in SECRETS:
+        if p.is_file():
+            assert p.read_bytes()[:64] not in body
+
+
+def test_http_survives_garbage_and_still_serves(viewer, capfd):
+    """Random bytes, a huge request line, a request cut off, a browser gone mid-answer: the next request
+    is answered, and nothing is raised in the server."""
+    rng = np.random.default_rng(3)
+    payloads = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in (1, 17, 900, 70000)]
+    payloads += [b"GET /" + b"a" * 70000 + b" HTTP/1.1\r\n\r\n", b"GET / HTTP/1.1\r\nHost: x\r\n",
+                 b"\r\n\r\n", b"GET /static/viewer.js HTTP/1.1\r\n\r\n"]
+    for data in payloads:
+        with socket.create_connection(("127.0.0.1", viewer.port), timeout=5) as s:
+            try:
+                s.sendall(data)
+                s.shutdown(socket.SHUT_WR)
+                s.settimeout(0.5)
+                s.recv(10)  # and go away without reading the rest
+            except OSError:
+                pass
+    for _ in range(20):  # a reset (RST) right after asking: the answer meets a closed connection
+        s = socket.create_connection(("127.0.0.1", viewer.port), timeout=5)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        s.sendall(b"GET /static/viewer.js HTTP/1.1\r\nHost: x\r\n\r\n" * 50)
+        s.close()
+    time.sleep(0.3)
+    assert raw_get(viewer.port, "/static/style.css")[0] == 200
+    assert raw_get(viewer.port, "/state.json")[0] == 200
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_warning_when_served_beyond_the_loopback():
+    from realtime.viewer import exposure_warning
+
+    for host in ("127.0.0.1", "127.0.1.1", "::1", "[::1]", "localhost"):
+        assert exposure_warning(host, 8765) is None
+    for host in ("0.0.0.0", "::", "192.168.1.20", "myhost.local"):
+        w = exposure_warning(host, 8765)
+        assert w is not None and "\n" not in w and "8765" in w and "127.0.0.1" in w, host
 
 
 def test_sse_sends_the_newest_frame_as_json(viewer):
     conn, resp = open_events(viewer)
     try:
         first = read_event(resp)
-        assert first == {"seq": 0, "notes": 0, "frame": None, "status": None}  # nothing published yet
+        assert first == {"seq": 0, "notes": 0, "frame": None, "status": None,  # nothing published yet
+                         "bad_datagrams": None}  # no OSC listener
         viewer.set_status(59.9, 3.25, 7.5, 2)
         viewer.publish(frame_msg(42))
         ev = read_event(resp)
@@ -290,12 +363,12 @@ def test_osc_listener_publishes_frames(viewer, profile):
         client.send_message("/syncviolin/joints", [1, 2.0])  # malformed: counted, not raised
         client.send_message("/syncviolin/pitch", [5, 0.25])  # malformed too
         t_end = time.monotonic() + 3
-        while (lis.published < 1 or lis.malformed < 2 or viewer.encoded()[1].count(b'"dropped":4') == 0) \
+        while (lis.published < 1 or lis.bad_datagrams < 2 or viewer.encoded()[1].count(b'"dropped":4') == 0) \
                 and time.monotonic() < t_end:
             time.sleep(0.02)
         st = json.loads(viewer.encoded()[1])
         f = st["frame"]
-        assert lis.published == 1 and lis.malformed == 2
+        assert lis.published == 1 and lis.bad_datagrams == 2
         assert f["index"] == 5 and f["time_s"] == 0.25 and f["codes"] == CODES
         # the pitch came after the frame (its playing message): put into that frame, not a new one
         assert st["seq"] == 1 and f["pitch_hz"] == 587.5 and f["pitch_confidence"] == 0.75

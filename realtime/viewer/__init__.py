@@ -11,21 +11,26 @@ import sys
 import threading
 
 from .osc_in import OscListener, parse_hostport, to_native
-from .server import ViewerServer, skeleton_info
+from .server import ViewerServer, exposure_warning, skeleton_info
 
-__all__ = ["OscListener", "ViewerServer", "main_view", "parse_hostport", "skeleton_info", "to_native"]
+__all__ = ["OscListener", "ViewerServer", "exposure_warning", "main_view", "parse_hostport", "skeleton_info",
+           "to_native"]
 
 
 def main_view(listen: str, http: str, coords: str) -> int:
     """``syncviolin view``: OSC in on ``listen`` (HOST:PORT, UDP), the page on ``http`` (HOST:PORT).
 
-    ``coords``: the sender's coordinate preset (zup, unity, unreal). Runs until Ctrl-C; returns 0.
-    Raises :class:`realtime.errors.EngineError` for a bad address or a port in use.
+    ``coords``: the sender's coordinate preset (zup, unity, unreal). Runs until Ctrl-C or SIGTERM; returns
+    0. Raises :class:`realtime.errors.EngineError` for a bad address or a port in use. Prints one warning
+    line when the page is served beyond the loopback, and the first few bad datagrams' reasons.
     """
+    import signal
+
     osc_host, osc_port = parse_hostport(listen, "--listen")
     http_host, http_port = parse_hostport(http, "--http")
     viewer = ViewerServer(http_host, http_port)
-    listener = OscListener(viewer, osc_host, osc_port, coords=coords)
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    listener = OscListener(viewer, osc_host, osc_port, coords=coords, log=log)
     listener.start()
     send_to = f"{'127.0.0.1' if osc_host in ('0.0.0.0', '::') else osc_host}:{listener.port}"
     example = f"syncviolin replay FILE --osc {send_to}" + (f" --coords {coords}" if coords != "zup" else "")
@@ -37,13 +42,23 @@ def main_view(listen: str, http: str, coords: str) -> int:
         raise
     print(f"syncviolin view: open {viewer.url}  (OSC in on udp {osc_host}:{listener.port}, "
           f"coords {coords}; Ctrl-C to stop)", file=sys.stderr, flush=True)
+    warning = exposure_warning(viewer.host, viewer.port, "the view page")
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    stop = threading.Event()
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     try:
-        threading.Event().wait()
+        while not stop.wait(0.5):
+            pass
     except KeyboardInterrupt:
         pass
     finally:
         listener.close()
         viewer.close()
-    print(f"syncviolin view: {listener.published} frames shown, {listener.malformed} malformed messages",
-          file=sys.stderr)
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+    print(f"syncviolin view: {listener.published} frames shown, {listener.datagrams} datagrams, "
+          f"bad_datagrams {listener.bad_datagrams}", file=sys.stderr)
     return 0

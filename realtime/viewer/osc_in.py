@@ -15,7 +15,11 @@ Understood (python-osc's UDP server, bundles included; handled one datagram at a
 - ``/syncviolin/event/note i f`` — the next published frame carries ``onset: true``;
 - ``/syncviolin/status f f f i`` — fps, latency p50 ms, latency p99 ms, dropped frames.
 
-Other addresses and malformed messages are counted (``ignored``, ``malformed``), never raised.
+Each datagram is read by :func:`realtime.osc.decode_datagram` and each message on the engine's addresses
+checked by :func:`realtime.osc.check_message`: a datagram that does not decode, or holds a message with
+other arguments (count, types, NaN, a code out of range), is counted in :attr:`OscListener.bad_datagrams`
+(the first few reasons passed to ``log``; the good messages of a bundle are still used), never raised, and
+the frames around it are drawn as if it had not come. Other addresses are counted (``ignored``).
 Joints arrive in the sender's ``--coords`` preset and are turned back into the native frame
 (:func:`to_native`, the inverse of ``models.skeleton.convert_coords``).
 """
@@ -23,9 +27,9 @@ Joints arrive in the sender's ``--coords`` preset and are turned back into the n
 from __future__ import annotations
 
 import errno
-import math
+import socket
 import threading
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
@@ -33,7 +37,18 @@ from models.labels import HEADS
 from models.skeleton import COORD_PRESETS, INDEX, N_JOINTS, native_coords
 
 from ..errors import EngineError
-from ..osc import ADDR_EVENT, ADDR_JOINT, ADDR_JOINTS, ADDR_PITCH, ADDR_PLAYING, ADDR_STATUS
+from ..osc import (
+    ADDR_EVENT,
+    ADDR_JOINT,
+    ADDR_JOINTS,
+    ADDR_PITCH,
+    ADDR_PLAYING,
+    ADDR_STATUS,
+    BadDatagrams,
+    OscDecodeError,
+    check_message,
+    decode_datagram,
+)
 from ..osc import ADDR_EVENT_NOTE as ADDR_NOTE
 from .server import ViewerServer
 
@@ -50,58 +65,84 @@ class OscListener:
     """Receive the engine's OSC on ``host:port`` (UDP; port 0: a free one) and publish it to ``viewer``.
 
     ``coords``: the preset the sender used (``--coords`` of the engine). ``start()`` binds and serves in
-    a background thread (EngineError when the port is taken); ``close()`` stops.
+    a background thread (EngineError when the port is taken); ``close()`` stops. ``log``: where the first
+    few bad datagrams' reasons go (one line each, then only counted).
     """
 
     def __init__(self, viewer: ViewerServer, host: str = "127.0.0.1", port: int = 9000,
-                 coords: str = "zup") -> None:
+                 coords: str = "zup", log: Callable[[str], None] | None = None) -> None:
         if coords not in COORD_PRESETS:
             raise EngineError(f"unknown coordinate preset {coords!r}; expected one of {COORD_PRESETS}")
         if not 0 <= int(port) <= 65535:
             raise EngineError(f"expected a UDP port 0–65535 to listen on, got {port}")
         self.viewer, self.host, self.port, self.coords = viewer, host, int(port), coords
-        self._server: Any = None  # pythonosc's BlockingOSCUDPServer, imported when started
+        self._sock: socket.socket | None = None
+        self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._pending: dict | None = None  # a joints message waiting for its playing message
         self._last_joints: np.ndarray | None = None
         self._per_joint = np.full((N_JOINTS, 3), np.nan)  # the joints profile, filled joint by joint
         self._onset = False
         self._pitch: dict = {"pitch_hz": None, "pitch_confidence": None}  # the last heard
-        self.received = 0
+        self.datagrams = 0
+        self.received = 0  # messages of good datagrams
         self.published = 0
         self.ignored = 0
-        self.malformed = 0
-        self.last_error = ""
+        self.bad = BadDatagrams(log, "syncviolin view")
+
+    @property
+    def bad_datagrams(self) -> int:
+        """Datagrams that did not decode or held a message with wrong arguments."""
+        return self.bad.count
 
     def start(self) -> None:
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import BlockingOSCUDPServer
-
-        if self._server is not None:
+        if self._sock is not None:
             return
-        d = Dispatcher()
-        d.set_default_handler(self._handle)
         try:
-            self._server = BlockingOSCUDPServer((self.host, self.port), d)
+            family = socket.getaddrinfo(self.host, self.port, type=socket.SOCK_DGRAM)[0][0]
+        except (socket.gaierror, UnicodeError, OverflowError) as e:
+            raise EngineError(f"cannot listen for OSC on {self.host}:{self.port} ({e}); "
+                              "expected a local address such as 127.0.0.1:9000") from e
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+            sock.bind((self.host, self.port))
         except OSError as e:
+            sock.close()
             if e.errno == errno.EADDRINUSE:
                 raise EngineError(f"UDP port {self.port} is in use; "
                                   "pick another with --listen HOST:PORT") from e
             raise EngineError(f"cannot listen for OSC on {self.host}:{self.port} ({e.strerror or e}); "
                               "expected a local address such as 127.0.0.1:9000") from e
-        self.port = self._server.server_address[1]
-        self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.2},
-                                        name="syncviolin-view-osc", daemon=True)
+        sock.settimeout(0.2)
+        self._sock = sock
+        self.port = sock.getsockname()[1]
+        self._closing.clear()
+        self._thread = threading.Thread(target=self._serve, args=(sock,), name="syncviolin-view-osc",
+                                        daemon=True)
         self._thread.start()
 
+    def _serve(self, sock: socket.socket) -> None:
+        while not self._closing.is_set():
+            try:
+                data = sock.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:  # closed under us, or a transient error: stop when closing, else go on
+                if self._closing.is_set():
+                    break
+                self._closing.wait(0.01)
+                continue
+            self.feed(data)
+
     def close(self) -> None:
-        if self._server is not None:
-            self._server.shutdown()
-            self._server.server_close()
-            self._server = None
+        self._closing.set()
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
 
     def __enter__(self) -> OscListener:
         self.start()
@@ -111,29 +152,49 @@ class OscListener:
         self.close()
 
     # ------------------------------------------------------------ messages
+    def feed(self, data: bytes) -> None:
+        """One datagram: its good messages handled in order; counted bad (once) if anything in it is not."""
+        self.datagrams += 1
+        try:
+            msgs = decode_datagram(data)
+        except OscDecodeError as e:
+            self._bad(str(e))
+            return
+        reason = None
+        for m in msgs:
+            try:
+                check_message(m)
+                self._handle(m.address, *m.args)
+            except OscDecodeError as e:
+                reason = reason or str(e)
+            except Exception as e:  # never expected after the checks; a bad datagram, not a dead thread
+                reason = reason or f"{m.address}: {type(e).__name__}: {e}"
+        if reason is not None:
+            self._bad(reason)
+
+    def _bad(self, reason: str) -> None:
+        self.bad.add(reason)
+        self.viewer.set_bad_datagrams(self.bad.count)
+
     def _handle(self, address: str, *args) -> None:
         self.received += 1
-        try:
-            if address == ADDR_JOINTS:
-                self._joints(args)
-            elif address == ADDR_PLAYING:
-                self._playing(args)
-            elif address == ADDR_PITCH:
-                self._pitch_msg(args)
-            elif address.startswith(ADDR_JOINT):
-                self._joint(address[len(ADDR_JOINT):], args)
-            elif address == ADDR_STATUS:
-                fps, p50, p99, dropped = args
-                self.viewer.set_status(float(fps), float(p50), float(p99), int(dropped))
-            elif address == ADDR_NOTE:
-                self._onset = True
-            elif address.startswith(ADDR_EVENT):
-                pass  # bow and string changes are in the playing message too
-            else:
-                self.ignored += 1
-        except (TypeError, ValueError, IndexError) as e:  # wrong count or type of arguments
-            self.malformed += 1
-            self.last_error = f"{address}: {type(e).__name__}: {e}"
+        if address == ADDR_JOINTS:
+            self._joints(args)
+        elif address == ADDR_PLAYING:
+            self._playing(args)
+        elif address == ADDR_PITCH:
+            self._pitch_msg(args)
+        elif address.startswith(ADDR_JOINT):
+            self._joint(address[len(ADDR_JOINT):], args)
+        elif address == ADDR_STATUS:
+            fps, p50, p99, dropped = args
+            self.viewer.set_status(float(fps), float(p50), float(p99), int(dropped))
+        elif address == ADDR_NOTE:
+            self._onset = True
+        elif address.startswith(ADDR_EVENT):
+            pass  # bow and string changes are in the playing message too
+        else:
+            self.ignored += 1
 
     def _joints(self, args: tuple) -> None:
         if len(args) != 2 + 3 * N_JOINTS:
@@ -157,8 +218,7 @@ class OscListener:
             raise ValueError(f"expected frame, time, {n} codes and {n} confidences, "
                              f"got {len(args)} arguments")
         index, time_s = int(args[0]), float(args[1])
-        playing = {"codes": [int(c) for c in args[2:2 + n]],
-                   "confidence": [float(c) if math.isfinite(float(c)) else 0.0 for c in args[2 + n:]]}
+        playing = {"codes": [int(c) for c in args[2:2 + n]], "confidence": [float(c) for c in args[2 + n:]]}
         if self._pending is not None and self._pending["index"] == index:
             frame, self._pending = self._pending, None
         elif np.isfinite(self._per_joint).all():  # the joints profile
@@ -170,9 +230,8 @@ class OscListener:
     def _pitch_msg(self, args: tuple) -> None:
         if len(args) != 4:
             raise ValueError(f"expected frame, time, f0 and confidence, got {len(args)} arguments")
-        index, f0, conf = int(args[0]), float(args[2]), float(args[3])
-        self._pitch = {"pitch_hz": f0 if math.isfinite(f0) else None,
-                       "pitch_confidence": conf if math.isfinite(conf) else None}
+        index, f0, conf = int(args[0]), float(args[2]), float(args[3])  # finite: check_message
+        self._pitch = {"pitch_hz": f0, "pitch_confidence": conf}
         self.viewer.set_pitch(index, f0, conf)
 
     def _publish(self, frame: dict, playing: dict | None) -> None:

@@ -3,11 +3,16 @@
 Standard library only (``http.server`` + ``threading``). Routes:
 
 - ``/`` — the page (``static/index.html``); ``/static/<file>`` — its script and style, nothing fetched
-  from elsewhere;
+  from elsewhere (only the files in ``static/`` by name: a path that tries to leave it — ``..``, an encoded
+  ``/`` or ``\\``, a NUL — is refused with 403, any other path 404);
 - ``/skeleton.json`` — joint names and parents (``models.skeleton``), the label heads and class names
   (``models.labels``), so the page knows the bones and can name the codes;
 - ``/state.json`` — the newest state once, for scripts and checks;
 - ``/events`` — ``text/event-stream``: the newest state as one JSON ``data:`` line per event.
+
+Bound beyond the loopback (:func:`exposure_warning`), the page is open to anyone who can reach the port;
+the commands print that warning once. A request the server cannot answer (bytes that are not HTTP, a
+browser gone mid-answer) is answered 400 or dropped, counted in ``http_errors``, never a traceback.
 
 The engine never waits on a browser: :meth:`ViewerServer.publish` (and the engine sink
 :meth:`ViewerServer.sink`) only store the newest message and bump a sequence number. Each browser has its
@@ -24,18 +29,21 @@ An event's JSON::
                "codes": [bow, string, finger, position], "confidence": [c × 4], "onset": false,
                "pitch_hz": 440.2, "pitch_confidence": 0.93,  # heard f0 (0: unvoiced; null: none heard)
                "latency_ms": 3.1} | null,
-     "status": {"fps": 60.0, "p50_ms": 3.0, "p99_ms": 6.2, "dropped": 0} | null}
+     "status": {"fps": 60.0, "p50_ms": 3.0, "p99_ms": 6.2, "dropped": 0} | null,
+     "bad_datagrams": 0}              # OSC datagrams rejected by `syncviolin view` (null in the engine)
 """
 
 from __future__ import annotations
 
 import errno
+import ipaddress
 import json
 import math
 import mimetypes
 import socket
 import threading
 import time
+import urllib.parse
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -49,6 +57,7 @@ from models import skeleton as S
 from ..errors import EngineError
 
 STATIC = Path(__file__).resolve().parent / "static"
+ASSETS = frozenset(p.name for p in STATIC.iterdir() if p.is_file())  # what /static/ serves, by name
 MAX_RATE_HZ = 30.0  # most events per second to one browser
 KEEPALIVE_S = 10.0  # an SSE comment line when nothing new arrives for this long
 SEND_TIMEOUT_S = 5.0  # a browser that takes no bytes for this long is cut off
@@ -84,11 +93,29 @@ def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def exposure_warning(host: str, port: int, what: str = "the viewer") -> str | None:
+    """One line to print when ``host`` is beyond the loopback (127.0.0.0/8, ::1, localhost), else None."""
+    h = host.strip("[]")
+    try:
+        local = h == "localhost" or ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        local = False
+    if local:
+        return None
+    shown = f"[{h}]" if ":" in h else (h or "0.0.0.0")
+    return (f"syncviolin: warning: {what} is served on {shown}:{port}, beyond this machine's loopback: "
+            "anyone who can reach the port sees the stream (no password); use 127.0.0.1 to keep it local")
+
+
 class _Http(ThreadingHTTPServer):
     daemon_threads = True
     block_on_close = False
     allow_reuse_address = True
     viewer: ViewerServer
+
+    def handle_error(self, request, client_address) -> None:
+        """A request that failed (the browser went away, …): counted, never a traceback."""
+        self.viewer.http_errors += 1
 
 
 class _Http6(_Http):
@@ -120,6 +147,8 @@ class ViewerServer:
         self._thread: threading.Thread | None = None
         self.clients = 0  # browsers connected to /events now
         self.send_errors = 0  # events that could not be sent (the browser went away)
+        self.http_errors = 0  # requests that failed while being answered
+        self._bad: int | None = None  # bad OSC datagrams (syncviolin view); None in the engine
 
     # ------------------------------------------------------------ life
     @property
@@ -220,19 +249,28 @@ class ViewerServer:
             self._version += 1
             self._cond.notify_all()
 
+    def set_bad_datagrams(self, n: int) -> None:
+        """The count of OSC datagrams the viewer's listener rejected (``bad_datagrams`` in the state)."""
+        with self._cond:
+            self._bad = int(n)
+            self._version += 1
+            self._cond.notify_all()
+
     # ------------------------------------------------------------ state out (browser side)
     def encoded(self) -> tuple[int, bytes]:
         """(version, JSON bytes) of the newest state; encoded once per version."""
         with self._cond:
             version, frame, status = self._version, self._frame, self._status
-            seq, notes = self._seq, self._notes
+            seq, notes, bad = self._seq, self._notes, self._bad
             if self._encoded[0] == version:
                 return self._encoded
         try:
-            data = json.dumps({"seq": seq, "notes": notes, "frame": frame, "status": status},
+            data = json.dumps({"seq": seq, "notes": notes, "frame": frame, "status": status,
+                               "bad_datagrams": bad},
                               default=_json_default, separators=(",", ":"), allow_nan=False).encode()
         except (TypeError, ValueError) as e:  # a message that is not JSON-able: say so on the page
             data = json.dumps({"seq": seq, "notes": notes, "frame": None, "status": status,
+                               "bad_datagrams": bad,
                                "error": f"the published frame is not JSON-able: {e}"}).encode()
         with self._cond:
             if version > self._encoded[0]:
@@ -256,6 +294,11 @@ class ViewerServer:
         return self._closing.is_set()
 
 
+def _escapes(name: str) -> bool:
+    """Whether a decoded request path tries to step out of a folder (a ``..`` part, a ``\\``, a NUL)."""
+    return ".." in name.split("/") or "\\" in name or "\0" in name
+
+
 class _Handler(BaseHTTPRequestHandler):
     server: _Http
     protocol_version = "HTTP/1.1"
@@ -265,16 +308,17 @@ class _Handler(BaseHTTPRequestHandler):
         """Quiet: the command prints the page's address once."""
 
     def do_GET(self) -> None:
-        path = self.path.split("?", 1)[0]
+        path = self.path.split("?", 1)[0].split("#", 1)[0]
         if path in ("/", "/index.html"):
             self._file(STATIC / "index.html")
         elif path.startswith("/static/"):
-            name = path[len("/static/"):]
-            target = (STATIC / name).resolve()
-            if "/" in name or "\\" in name or target.parent != STATIC or not target.is_file():
-                self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8")
+            name = urllib.parse.unquote(path[len("/static/"):], errors="replace")
+            if name in ASSETS:  # by name only: nothing outside static/ can be named
+                self._file(STATIC / name)
+            elif _escapes(name):
+                self._send(HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain; charset=utf-8")
             else:
-                self._file(target)
+                self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8")
         elif path == "/skeleton.json":
             info = skeleton_info(self.server.viewer.hint)
             self._send(HTTPStatus.OK, json.dumps(info).encode(), "application/json")
@@ -282,6 +326,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(HTTPStatus.OK, self.server.viewer.encoded()[1], "application/json")
         elif path == "/events":
             self._events()
+        elif _escapes(urllib.parse.unquote(path, errors="replace")):
+            self._send(HTTPStatus.FORBIDDEN, b"forbidden\n", "text/plain; charset=utf-8")
         else:
             self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain; charset=utf-8")
 
