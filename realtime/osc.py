@@ -599,8 +599,9 @@ def decode_datagram(data: bytes) -> list[Message]:
 
 
 def _tags_text(tags: str) -> str:
-    """",iff…f" → "i f f×225": a type tag string as the OSC reference writes it (runs over 3 counted)."""
-    parts, body = [], tags[1:] if tags.startswith(",") else tags
+    """A type tag string for a reason: ",ifs" → "i f s", a run of more than 3 as "f×226"."""
+    parts: list[str] = []
+    body = tags[1:] if tags.startswith(",") else tags
     i = 0
     while i < len(body) and len(parts) < 12:
         j = i
