@@ -84,6 +84,16 @@ def _add_output(p: argparse.ArgumentParser) -> None:
                         "every frame answered however late)")
 
 
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 (or inf), got {text!r}")
+    return v
+
+
 def _max_lag(text: str) -> float:
     try:
         v = float(text)
@@ -132,8 +142,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="STREAMED.npz")
     p.add_argument("--audio", type=Path, default=None, help="the replayed file (the preview's sound strip)")
     p.add_argument("--fps", type=int, default=60, help="the stream's frame rate")
-    p.add_argument("--idle", type=float, default=2.0, help="stop after this long without datagrams (s)")
-    p.add_argument("--wait", type=float, default=60.0, help="give up if nothing arrives for this long (s)")
+    p.add_argument("--idle", type=_seconds, default=2.0,
+                   help="stop after this long without datagrams (s; 'inf': only Ctrl-C or SIGTERM stop it)")
+    p.add_argument("--wait", type=_seconds, default=60.0, help="give up if nothing arrives for this long (s)")
+    p.add_argument("--checkpoint", type=_seconds, default=None, metavar="SECONDS",
+                   help="also write the npz every SECONDS while recording (atomically: a kill leaves the "
+                        "last checkpoint); it is always written at the end, on Ctrl-C, SIGTERM or an error")
+    p.add_argument("--max-gap", type=_seconds, default=60.0, metavar="SECONDS",
+                   help="frame numbers further than this from the stream's (in frames at --fps) are counted "
+                        "as bad datagrams and not recorded (default 60)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--json-stats", type=Path, default=None, metavar="FILE",
+                   help="write datagrams, frames, bad_datagrams and their first reasons to FILE at exit")
     p = sub.add_parser("bench", help="measure compute, latency, real-time factor and concurrent streams")
     _add_model(p, engine=False)  # bench measures the default engine settings
     p.add_argument("--seconds", type=float, default=60.0, help="paced replay length for the latency test")
@@ -411,15 +431,87 @@ def cmd_devices(a) -> int:
     return 0
 
 
+class ListenStatus:
+    """``listen``'s live status line (a terminal: rewritten in place; else a line every 5 s)."""
+
+    def __init__(self, writer) -> None:
+        self.writer = writer
+        self.tty = sys.stderr.isatty()
+        self._last_line = -math.inf
+        self._shown = False
+
+    def __call__(self, cap) -> None:
+        now = time.monotonic()
+        if not self.tty and now - self._last_line < 5.0:
+            return
+        self._last_line = now
+        line = f"syncviolin listen: {cap.status_text()}, checkpoints {self.writer.checkpoints}"
+        print("\r" + line if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+        self._shown = True
+
+    def end(self) -> None:
+        if self.tty and self._shown:
+            print(file=sys.stderr)
+
+
+def _stop_on_signals(stop: threading.Event) -> dict:
+    """SIGINT and SIGTERM set ``stop`` (a second one while stopping interrupts); returns the old handlers.
+    Only in the main thread (elsewhere signals cannot be caught: nothing is changed)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+
 def cmd_listen(a) -> int:
-    from .capture import listen, save
+    import signal
+
+    from .capture import Capture, Writer, listen
 
     if not 1 <= a.port <= 65535:
         raise EngineError(f"--port must be in 1..65535, got {a.port}")
-    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
-    cap = listen(a.port, host=a.host, coords=a.coords, idle_s=a.idle, wait_s=a.wait, log=log)
-    path = save(cap, a.out, a.fps, a.audio)
-    print(f"syncviolin listen: {len(cap.joints)} frames → {path}", file=sys.stderr)
+    if not 1 <= a.fps <= 1000:
+        raise EngineError(f"--fps must be a frame rate in 1..1000, got {a.fps}")
+    log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    max_gap = a.max_gap * a.fps
+    cap = Capture(a.coords, max_gap=int(min(max_gap, 2**32)), log=log)
+    writer = Writer(a.out, a.fps, a.audio, log=log)
+    status = None if a.quiet else ListenStatus(writer)
+    stop = threading.Event()
+    old = _stop_on_signals(stop)
+    failed: BaseException | None = None
+    try:
+        try:
+            listen(a.port, host=a.host, coords=a.coords, idle_s=a.idle, wait_s=a.wait, log=log, cap=cap,
+                   writer=writer, checkpoint_s=a.checkpoint, stop=stop, status=status)
+        except Exception as e:  # whatever ends the recording, what arrived is written below
+            failed = e
+        finally:
+            if status is not None:
+                status.end()
+        path = None if cap.span() is None else writer.final(cap)
+        if a.json_stats is not None:
+            a.json_stats.parent.mkdir(parents=True, exist_ok=True)
+            a.json_stats.write_text(json.dumps({**cap.stats(), "checkpoints": writer.checkpoints}, indent=2))
+        if path is None:
+            if failed is not None:
+                raise failed
+            raise EngineError("no /syncviolin/joints frames were received; nothing written")
+        print(f"syncviolin listen: {cap.frames()} frames → {path}", file=sys.stderr)
+        if failed is not None:
+            print(f"syncviolin listen: stopped by an error; everything received is in {path}",
+                  file=sys.stderr)
+            raise failed
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
     return 0
 
 
