@@ -347,8 +347,7 @@ def test_view_command_survives_what_python_osc_cannot_decode():
 def start_listen(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, int, Path]:
     port, out = free_udp_port(), tmp_path / "rec.npz"
     proc = subprocess.Popen([sys.executable, "-m", "realtime", "listen", "--port", str(port),
-                             "--out", str(out), "--quiet", *args], cwd=REPO, stderr=subprocess.PIPE,
-                            text=True)
+                             "--out", str(out), *args], cwd=REPO, stderr=subprocess.PIPE, text=True)
     lines = [proc.stderr.readline() for _ in range(1)]
     while "listening on udp" not in lines[-1] and lines[-1] and len(lines) < 50:
         lines.append(proc.stderr.readline())
@@ -361,11 +360,12 @@ def send_frames(port: int, frames: range) -> None:
 
 
 def test_sigterm_writes_everything(tmp_path):
+    """SIGTERM: the whole recording written, exit 0; the status line counts the bad datagrams."""
     proc, port, out = start_listen(tmp_path, "--idle", "inf")
     try:
         send_frames(port, range(120))
         send_paced(port, [joints_message(INT32_MAX), b"\xffjunk"])
-        time.sleep(0.5)
+        time.sleep(1.5)  # the first status line comes a second after the start
         assert not out.exists()  # no checkpoint asked: written only at the end
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(30) == 0
@@ -374,11 +374,13 @@ def test_sigterm_writes_everything(tmp_path):
         stop_process(proc)
     z = np.load(out)
     np.testing.assert_array_equal(z["frame"], np.arange(120))
-    assert z["received"].all() and "bad_datagrams 2" in err and "Traceback" not in err
+    assert z["received"].all() and "Traceback" not in err
+    assert "syncviolin listen: 120 frames, 362 datagrams, bad_datagrams 2, checkpoints 0" in err
+    assert f"syncviolin listen: 120 frames → {out}" in err
 
 
 def test_sigkill_leaves_the_last_checkpoint(tmp_path):
-    proc, port, out = start_listen(tmp_path, "--idle", "inf", "--checkpoint", "0.3")
+    proc, port, out = start_listen(tmp_path, "--idle", "inf", "--checkpoint", "0.3", "--quiet")
     try:
         send_frames(port, range(100))
         t_end = time.monotonic() + 20

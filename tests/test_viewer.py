@@ -430,6 +430,27 @@ def test_main_view_runs_until_ctrl_c():
             proc.wait()
 
 
+def test_main_view_warns_once_when_served_beyond_the_loopback():
+    import sys
+
+    code = "from realtime.viewer import main_view; raise SystemExit(main_view('127.0.0.1:0', " \
+           "'0.0.0.0:0', 'zup'))"
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stderr.readline().startswith("syncviolin view: open http://127.0.0.1:")
+        warning = proc.stderr.readline()
+        assert warning.startswith("syncviolin: warning: the view page is served on 0.0.0.0:")
+        assert "use 127.0.0.1 to keep it local" in warning
+        proc.terminate()
+        assert proc.wait(10) == 0
+        assert "warning" not in proc.stderr.read()  # once
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 # ---------------------------------------------------------------- the page in a real browser
 def find_chromium() -> str:
     exe = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")

@@ -40,16 +40,16 @@ def main_view(listen: str, http: str, coords: str) -> int:
     except BaseException:
         listener.close()
         raise
-    print(f"syncviolin view: open {viewer.url}  (OSC in on udp {osc_host}:{listener.port}, "
-          f"coords {coords}; Ctrl-C to stop)", file=sys.stderr, flush=True)
-    warning = exposure_warning(viewer.host, viewer.port, "the view page")
-    if warning:
-        print(warning, file=sys.stderr, flush=True)
     stop = threading.Event()
     old = None
-    if threading.current_thread() is threading.main_thread():
-        old = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
+    if threading.current_thread() is threading.main_thread():  # before the first line: a SIGTERM from then on
+        old = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())  # stops it cleanly
     try:
+        print(f"syncviolin view: open {viewer.url}  (OSC in on udp {osc_host}:{listener.port}, "
+              f"coords {coords}; Ctrl-C to stop)", file=sys.stderr, flush=True)
+        warning = exposure_warning(viewer.host, viewer.port, "the view page")
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
         while not stop.wait(0.5):
             pass
     except KeyboardInterrupt:
