@@ -153,6 +153,9 @@ def test_decode_reads_what_the_engine_and_python_osc_write():
     (m,) = decode_datagram(b.build().dgram)
     assert m.args == (1, 2.5, "hi", b"blob", True, False, None, 2**40, [1, [2, "a"]], 1.5)
     assert check_message(m) is False  # not an address of ours: not checked
+    payload = struct.pack(">QiI4s", 5, ord("A"), 0x11223344, b"\x01\x02\x03\x04") + b"sym\0"
+    (m,) = decode_datagram(raw_message("/more", ",tcrmSI", payload))
+    assert m.args == (5, "A", 0x11223344, (1, 2, 3, 4), "sym", math.inf)
     assert decode_datagram(nested(b"/x\0\0", MAX_BUNDLE_DEPTH)) == [("/x", ",", ())]
     assert decode_datagram(b"#bundle\0" + bytes(8)) == []  # an empty bundle is OSC (and carries nothing)
 
@@ -359,15 +362,16 @@ def send_frames(port: int, frames: range) -> None:
     send_paced(port, [d for f in frames for d in good_frame(f)])
 
 
-def test_sigterm_writes_everything(tmp_path):
-    """SIGTERM: the whole recording written, exit 0; the status line counts the bad datagrams."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_writes_everything(tmp_path, sig):
+    """SIGTERM (or Ctrl-C): the whole recording written, exit 0; the status line counts the bad datagrams."""
     proc, port, out = start_listen(tmp_path, "--idle", "inf")
     try:
         send_frames(port, range(120))
         send_paced(port, [joints_message(INT32_MAX), b"\xffjunk"])
         time.sleep(1.5)  # the first status line comes a second after the start
         assert not out.exists()  # no checkpoint asked: written only at the end
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         assert proc.wait(30) == 0
         err = proc.stderr.read()
     finally:
@@ -434,3 +438,24 @@ def test_an_error_while_recording_writes_what_arrived(tmp_path, monkeypatch, cap
     z = np.load(out)
     np.testing.assert_array_equal(z["frame"], np.arange(67))  # 3 datagrams a frame: 199 fed, 67 joints
     assert "everything received is in" in capsys.readouterr().err
+
+
+def test_a_failing_checkpoint_is_reported_once_and_recording_goes_on(tmp_path):
+    from realtime.capture import Writer
+    from realtime.errors import EngineError
+
+    (tmp_path / "file").write_text("not a folder")
+    lines: list[str] = []
+    cap = Capture()
+    for d in good_frame(0):
+        cap.feed(d)
+    w = Writer(tmp_path / "file" / "rec.npz", FPS, log=lines.append)
+    for _ in range(3):
+        assert w.checkpoint(cap)
+        w._thread.join(10)
+    assert w.checkpoints == 0 and len(lines) == 1 and "still recording" in lines[0]
+    with pytest.raises(EngineError, match="cannot write .*expected a writable path"):
+        w.final(cap)
+    good = Writer(tmp_path / "ok.npz", FPS)
+    assert good.checkpoint(cap) and good.final(cap).is_file() and good.checkpoints == 1
+    np.testing.assert_array_equal(np.load(tmp_path / "ok.npz")["frame"], [0])
