@@ -277,13 +277,13 @@ class Capture:
 class Writer:
     """Writes a capture's npz to ``out`` atomically (:func:`realtime.record.save_npz`): checkpoints in a
     background thread (:meth:`checkpoint`, skipped while one is being written) and the last one at the end
-    (:meth:`final`, after the running checkpoint). ``audio_file`` is read once, at the first write."""
+    (:meth:`final`, after the running checkpoint). ``audio_file`` is read once, at the first write (one
+    that cannot be read is said once and left out: the recording is written without its sound)."""
 
     def __init__(self, out: str | Path, fps: int, audio_file: str | Path | None = None,
                  log: Callable[[str], None] | None = None) -> None:
         self.out, self.fps, self.audio_file, self.log = Path(out), int(fps), audio_file, log
         self.checkpoints = 0  # written
-        self.last_frames = 0  # frames in the last file written
         self.last_error = ""
         self._audio: np.ndarray | None = None
         self._lock = threading.Lock()  # one write at a time
@@ -298,10 +298,14 @@ class Writer:
 
         with self._lock:
             if self.audio_file is not None and self._audio is None:
-                self._audio = model_rate_audio(self.audio_file)
-            path = save_npz(self.out, cap.arrays(self.fps, self._audio))
-            self.last_frames = cap.frames()
-            return path
+                try:
+                    self._audio = model_rate_audio(self.audio_file)
+                except Exception as e:  # the recording matters more than its sound strip
+                    if self.log is not None:
+                        self.log(f"syncviolin listen: cannot read --audio {self.audio_file} ({e}); "
+                                 "writing the recording without it")
+                    self.audio_file = None
+            return save_npz(self.out, cap.arrays(self.fps, self._audio))
 
     def _checkpoint(self, cap: Capture) -> None:
         try:

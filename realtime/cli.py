@@ -479,6 +479,8 @@ def cmd_listen(a) -> int:
         raise EngineError(f"--port must be in 1..65535, got {a.port}")
     if not 1 <= a.fps <= 1000:
         raise EngineError(f"--fps must be a frame rate in 1..1000, got {a.fps}")
+    if a.audio is not None and not a.audio.is_file():
+        raise EngineError(f"--audio {a.audio}: no such file; expected the replayed audio file")
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     max_gap = a.max_gap * a.fps
     cap = Capture(a.coords, max_gap=int(min(max_gap, 2**32)), log=log)

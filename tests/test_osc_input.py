@@ -459,3 +459,21 @@ def test_a_failing_checkpoint_is_reported_once_and_recording_goes_on(tmp_path):
     good = Writer(tmp_path / "ok.npz", FPS)
     assert good.checkpoint(cap) and good.final(cap).is_file() and good.checkpoints == 1
     np.testing.assert_array_equal(np.load(tmp_path / "ok.npz")["frame"], [0])
+
+
+def test_an_unreadable_audio_file_leaves_the_recording_without_its_sound(tmp_path, capsys):
+    from realtime.capture import Writer
+
+    (tmp_path / "not_audio.wav").write_text("not audio")
+    lines: list[str] = []
+    cap = Capture()
+    for f in range(5):
+        for d in good_frame(f):
+            cap.feed(d)
+    path = Writer(tmp_path / "rec.npz", FPS, tmp_path / "not_audio.wav", log=lines.append).final(cap)
+    z = np.load(path)
+    np.testing.assert_array_equal(z["frame"], np.arange(5))
+    assert not z["audio"].any() and len(lines) == 1 and "without it" in lines[0]
+    rc = cli.main(["listen", "--port", "9", "--out", str(tmp_path / "x.npz"), "--audio",
+                   str(tmp_path / "missing.wav")])
+    assert rc == 2 and "--audio" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
