@@ -640,6 +640,11 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         assert text["v-position"] == "1st" and text["s-fps"] == "60.0" and text["s-dropped"] == "1"
         assert text["s-latency"] == "3.2 / 6.8 ms" and text["conn"] == "live" and int(text["s-frame"]) > 1000
         assert text["s-pitch"] == PITCH_TEXT
+        assert browser.eval("document.getElementById('s-bad').hidden")  # no OSC listener: no such row
+        viewer.set_bad_datagrams(3)  # what syncviolin view's listener reports
+        browser.wait_for("document.getElementById('s-bad').textContent === '3' && "
+                         "!document.getElementById('s-bad').hidden && "
+                         "!document.getElementById('t-bad').hidden")
         rows = browser.eval("['s-pitch', 's-fps'].map((k) => "
                             "document.getElementById(k).getBoundingClientRect().height)")
         assert rows[0] == rows[1], rows  # one line, as the other readouts

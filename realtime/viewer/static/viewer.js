@@ -2,9 +2,10 @@
 //
 // Data: /skeleton.json (joint names, parents, label classes) once, then /events (Server-Sent Events),
 // each event {seq, frame: {index, time_s, joints[75][3], codes[4], confidence[4], onset, pitch_hz,
-// pitch_confidence, latency_ms}, status: {fps, p50_ms, p99_ms, dropped}}. Joints are metres in the
-// native frame: z up, x to the performer's right, y forward (towards the audience), origin on the floor
-// between the feet. pitch_hz is the heard f0 (0: unvoiced; null or absent: none heard).
+// pitch_confidence, latency_ms}, status: {fps, p50_ms, p99_ms, dropped}, bad_datagrams (syncviolin
+// view's rejected OSC datagrams; null in the engine's view)}. Joints are metres in the native frame:
+// z up, x to the performer's right, y forward (towards the audience), origin on the floor between the
+// feet. pitch_hz is the heard f0 (0: unvoiced; null or absent: none heard).
 // The violin and the bow are estimated here from the joints (see estimateInstrument).
 "use strict";
 
@@ -323,6 +324,13 @@
     }
     setText("s-fps", st ? fmt(st.fps, 1) : "—");
     setText("s-dropped", st && Number.isFinite(st.dropped) ? String(st.dropped) : "—");
+    // OSC datagrams `syncviolin view` rejected (null in the engine's own view: the row stays hidden)
+    const bad = state && Number.isFinite(state.bad_datagrams) ? String(state.bad_datagrams) : null;
+    if (shown["bad-hidden"] !== (bad === null)) {
+      shown["bad-hidden"] = bad === null;
+      $("t-bad").hidden = $("s-bad").hidden = bad === null;
+    }
+    setText("s-bad", bad === null ? "—" : bad);
     const notes = state && Number.isFinite(state.notes) ? state.notes : null;
     setText("s-notes-n", notes === null ? "—" : String(notes));
     setClass("note-flash", "flash" + (performance.now() - noteAt < FLASH_MS ? " on" : ""));
