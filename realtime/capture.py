@@ -162,7 +162,10 @@ class Capture:
             key = m.address if m.address in self.counts or len(self.counts) < MAX_ADDRESSES else "(others)"
             self.counts[key] = self.counts.get(key, 0) + 1
             if ours and m.address in (ADDR_JOINTS, ADDR_PLAYING, ADDR_PITCH):
-                self._store(m.address, m.args)
+                try:
+                    self._store(m.address, m.args)
+                except Exception as e:  # never expected after the checks: a bad datagram, not a lost take
+                    reason = reason or f"{m.address}: could not be recorded ({type(e).__name__}: {e})"
         if reason is not None:
             self.bad.add(reason)
 
@@ -170,9 +173,9 @@ class Capture:
         f = int(args[0])
         new_joints = address == ADDR_JOINTS and f not in self.joints
         if address == ADDR_JOINTS:
-            self.times[f] = float(args[1])
             xyz = np.asarray(args[2:], np.float32).reshape(S.N_JOINTS, 3)
             self.joints[f] = S.native_coords(xyz, self.coords).astype(np.float32)
+            self.times[f] = float(args[1])
         elif address == ADDR_PLAYING:
             self.playing[f] = np.asarray(args[2:6], np.int8)
         else:

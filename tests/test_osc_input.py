@@ -477,3 +477,21 @@ def test_an_unreadable_audio_file_leaves_the_recording_without_its_sound(tmp_pat
     rc = cli.main(["listen", "--port", "9", "--out", str(tmp_path / "x.npz"), "--audio",
                    str(tmp_path / "missing.wav")])
     assert rc == 2 and "--audio" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
+
+
+def test_a_message_that_cannot_be_stored_is_a_bad_datagram_not_a_lost_take(monkeypatch):
+    """Past the checks nothing is expected to fail; if storing one message does, it is counted, the rest
+    kept."""
+    from models import skeleton
+
+    native = skeleton.native_coords
+    monkeypatch.setattr(skeleton, "native_coords",
+                        lambda xyz, preset: native(xyz, preset) if xyz[0, 0] < 1.0 else 1 / 0)
+    cap = Capture()
+    for f in range(30):
+        for d in good_frame(f):
+            cap.feed(d)
+    sent = [f for f in range(30) if pose(f)[0, 0] < 1.0]
+    assert 0 < len(sent) < 30
+    assert cap.frames() == len(sent) and cap.bad_datagrams == 30 - len(sent)
+    assert "ZeroDivisionError" in cap.bad.reasons[0]
