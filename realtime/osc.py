@@ -451,6 +451,11 @@ def _short(text: str, n: int = 60) -> str:
     return repr(text) if len(text) <= n else repr(text[:n]) + f"… ({len(text)} characters)"
 
 
+def _addr(address: str) -> str:
+    """An address for a reason: as it is when short and printable, else :func:`_short` (quoted, escaped)."""
+    return address if len(address) <= 60 and address.isprintable() else _short(address)
+
+
 def _read_string(data: bytes, pos: int, end: int, what: str) -> tuple[str, int]:
     """An OSC string at ``pos`` (NUL-terminated, padded to 4 bytes, UTF-8) → (text, position after it)."""
     nul = data.find(b"\0", pos, end)
@@ -496,13 +501,13 @@ def _decode_message(data: bytes, pos: int, end: int) -> Message:
         return Message(address, ",", ())
     tags, pos = _read_string(data, pos, end, "type tag string")
     if not tags.startswith(","):
-        raise OscDecodeError(f"{_short(address)}: expected a type tag string starting with ',', "
+        raise OscDecodeError(f"{_addr(address)}: expected a type tag string starting with ',', "
                              f"got {_short(tags)}")
     types = tags[1:]
     fixed = _fixed_struct(types) if len(types) <= 512 else None
     if fixed is not None:  # the common case, every argument of a fixed size: one unpack
         if pos + fixed.size > end:
-            raise OscDecodeError(f"{_short(address)}: expected {fixed.size} bytes of arguments for types "
+            raise OscDecodeError(f"{_addr(address)}: expected {fixed.size} bytes of arguments for types "
                                  f"{_tags_text(tags)}, got {end - pos} (truncated?)")
         vals = iter(fixed.unpack_from(data, pos))
         pos += fixed.size
@@ -517,7 +522,7 @@ def _decode_message(data: bytes, pos: int, end: int) -> Message:
                 st = _fixed_struct(t)
                 assert st is not None
                 if pos + st.size > end:
-                    raise OscDecodeError(f"{_short(address)}: expected a {t!r} argument at byte {pos}; "
+                    raise OscDecodeError(f"{_addr(address)}: expected a {t!r} argument at byte {pos}; "
                                          "the datagram ends first (truncated?)")
                 stack[-1].append(_convert(t, st.unpack_from(data, pos)[0]))
                 pos += st.size
@@ -526,18 +531,18 @@ def _decode_message(data: bytes, pos: int, end: int) -> Message:
                 stack[-1].append(v)
             elif t == "b":
                 if pos + 4 > end:
-                    raise OscDecodeError(f"{_short(address)}: expected a blob size at byte {pos}; the "
+                    raise OscDecodeError(f"{_addr(address)}: expected a blob size at byte {pos}; the "
                                          "datagram ends first (truncated?)")
                 n = struct.unpack_from(">i", data, pos)[0]
                 stop = pos + 4 + n
                 if n < 0 or stop > end:
-                    raise OscDecodeError(f"{_short(address)}: expected a blob of 0…{end - pos - 4} bytes "
+                    raise OscDecodeError(f"{_addr(address)}: expected a blob of 0…{end - pos - 4} bytes "
                                          f"at byte {pos}, got a size of {n}")
                 stack[-1].append(data[pos + 4:stop])
                 pos = stop + (-n) % 4
             elif t == "[":
                 if len(stack) > MAX_BUNDLE_DEPTH:
-                    raise OscDecodeError(f"{_short(address)}: expected arrays nested at most "
+                    raise OscDecodeError(f"{_addr(address)}: expected arrays nested at most "
                                          f"{MAX_BUNDLE_DEPTH} deep")
                 inner: list[Any] = []
                 stack[-1].append(inner)
@@ -545,13 +550,13 @@ def _decode_message(data: bytes, pos: int, end: int) -> Message:
             elif t == "]" and len(stack) > 1:
                 stack.pop()
             else:
-                raise OscDecodeError(f"{_short(address)}: expected OSC type tags (i f s b h d t T F N I c "
+                raise OscDecodeError(f"{_addr(address)}: expected OSC type tags (i f s b h d t T F N I c "
                                      f"r m [ ]), got {t!r} in {_short(tags)}")
         if len(stack) != 1:
-            raise OscDecodeError(f"{_short(address)}: expected a ']' for every '[' in {_short(tags)}")
+            raise OscDecodeError(f"{_addr(address)}: expected a ']' for every '[' in {_short(tags)}")
         args = tuple(out)
     if pos != end:
-        raise OscDecodeError(f"{_short(address)}: expected the message to end after its arguments "
+        raise OscDecodeError(f"{_addr(address)}: expected the message to end after its arguments "
                              f"({_tags_text(tags)}), {end - pos} bytes are left")
     return Message(address, tags, args)
 
@@ -630,7 +635,7 @@ _EVENT_VALUES = {ADDR_EVENT_BOW: tuple(c for c in CLASSES["bow"] if c != "none")
 
 def _finite(address: str, vals: Sequence[float], what: str) -> None:
     if not all(math.isfinite(v) for v in vals):
-        raise OscDecodeError(f"{address}: expected finite {what}, got NaN or infinity")
+        raise OscDecodeError(f"{_addr(address)}: expected finite {what}, got NaN or infinity")
 
 
 def check_message(msg: Message) -> bool:
@@ -651,7 +656,7 @@ def check_message(msg: Message) -> bool:
     else:
         return False
     if tags != expected[0]:
-        raise OscDecodeError(f"{address}: expected types {expected[1]} ({expected[2]}), "
+        raise OscDecodeError(f"{_addr(address)}: expected types {expected[1]} ({expected[2]}), "
                              f"got {_tags_text(tags)}")
     if address.startswith(ADDR_JOINT):
         _finite(address, args, "coordinates")
@@ -659,14 +664,14 @@ def check_message(msg: Message) -> bool:
     if address == ADDR_STATUS:
         return True
     if args[0] < 0:
-        raise OscDecodeError(f"{address}: expected a frame number ≥ 0, got {args[0]}")
+        raise OscDecodeError(f"{_addr(address)}: expected a frame number ≥ 0, got {args[0]}")
     _finite(address, args[1:2], "media time")
     if address == ADDR_JOINTS:
         _finite(address, args[2:], "joint coordinates")
     elif address == ADDR_PLAYING:
         codes = args[2:6]
         if not all(0 <= c < n for c, n in zip(codes, _N_CODES, strict=True)):
-            raise OscDecodeError(f"{address}: expected codes in 0..{[n - 1 for n in _N_CODES]} for "
+            raise OscDecodeError(f"{_addr(address)}: expected codes in 0..{[n - 1 for n in _N_CODES]} for "
                                  f"{HEADS}, got {list(codes)}")
         _finite(address, args[6:], "confidences")
     elif address == ADDR_PITCH:

@@ -112,6 +112,8 @@ def bad_datagrams(rng: np.random.Generator, far: bool = True) -> list[tuple[str,
                                            struct.pack(">if", 1, 0.5) + b"u" * 60001 + b"\0\0\0")),
         ("huge address, no NUL", b"/" + b"a" * 65000),
         ("unknown type tag", raw_message("/syncviolin/joint/pelvis", ",fxf", bytes(12))),
+        ("terminal escapes in an address", encode_message("/syncviolin/joint/\x1b[2J\x1b]0;x\x07", [1])),
+        ("terminal escapes in an event", encode_message("/syncviolin/event/string", [1, 0.5, "\x1b[31mE"])),
         ("type tags without a comma", raw_message("/syncviolin/pitch", "ifff", bytes(16))),
         ("string not NUL-terminated", b"/syncviolin/event/bow\0\0\0,ifs\0\0\0\0" + bytes(8) + b"upup"),
         ("blob of a negative size", raw_message("/x", ",b", struct.pack(">i", -8))),
@@ -167,6 +169,7 @@ def test_every_bad_datagram_is_an_osc_decode_error_that_says_what_was_expected()
             for m in decode_datagram(data):
                 check_message(m)
         assert len(str(e.value)) < 400, name  # a huge address or string is never quoted whole
+        assert "\x1b" not in str(e.value) and "\x07" not in str(e.value), name  # nor written raw
     for _ in range(3000):  # random bytes and random cuts of good datagrams: only OscDecodeError, ever
         data = rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8).tobytes()
         if rng.random() < 0.5:

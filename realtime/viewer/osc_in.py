@@ -168,7 +168,7 @@ class OscListener:
             except OscDecodeError as e:
                 reason = reason or str(e)
             except Exception as e:  # never expected after the checks; a bad datagram, not a dead thread
-                reason = reason or f"{m.address}: {type(e).__name__}: {e}"
+                reason = reason or f"{m.address!r:.80}: {type(e).__name__}: {e}"
         if reason is not None:
             self._bad(reason)
 
