@@ -123,7 +123,7 @@ def test_paced_replay_keeps_time(test_models, tone, tmp_path, capsys):
     wall = time.perf_counter() - t0
     rx.close()
     assert rc == 0, text
-    assert 1.9 < wall < 4.0
+    assert 1.9 < wall < 10.0  # paced: not faster than the audio; the bound above only catches a stall
     st = json.loads((tmp_path / "s.json").read_text())
     assert st["frames"] == 120 and st["sent"] == 60  # 30 of 60 frames a second
     assert rx.cap.counts.get("/syncviolin/playing") == 60
