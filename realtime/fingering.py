@@ -55,6 +55,8 @@ LOW_G_FROM = L.VIOLIN_LOWEST_MIDI - 1.4
 #: leaps a pitch tracker makes when it locks on a harmonic or a subharmonic (2nd, 3rd, 4th): octave, twelfth,
 #: two octaves, in semitones
 HARMONIC_LEAPS = frozenset((12, 19, 24))
+#: the heads whose posteriors smoothing_s averages: where the hand is changes slowly, the finger each note
+SMOOTHED_HEADS = ("string", "position")
 N_STATES = FG.N_STRINGS * L.N_POSITIONS * FG.N_FINGERS  # every (string, position, finger)
 _OFFSET = {h: sum(L.N_CLASSES[g] for g in FINGERING_HEADS[:i]) for i, h in enumerate(FINGERING_HEADS)}
 
@@ -83,7 +85,7 @@ class DecoderConfig:
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
     harmonic_min_note_s: float = 0.05  # … this long when it lies an octave, a twelfth or two octaves away
     harmonic_cost: float = math.inf  # placements of notes a tracker hears as this one cost this (inf: none)
-    smoothing_s: float = 0.0  # placements scored on posteriors averaged over about this long (0: the frame's)
+    smoothing_s: float = 0.0  # string and position posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
     strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand
@@ -186,13 +188,13 @@ class FingeringDecoder:
         ps, raw = posteriors["string"], posteriors
         if self._keep:
             if self._avg is None:
-                self._avg = {h: np.array(posteriors[h], np.float64) for h in FINGERING_HEADS}
+                self._avg = {h: np.array(posteriors[h], np.float64) for h in SMOOTHED_HEADS}
             else:
                 k = self._keep
                 for h, a in self._avg.items():
                     a *= k
                     a += (1.0 - k) * posteriors[h]
-            posteriors = self._avg
+            posteriors = {**posteriors, **self._avg}
         note = self._heard_note(f0_hz, confidence)
         if note is None:
             self._unheard += 1
