@@ -63,3 +63,11 @@ def test_the_shipped_model_on_real_notes_and_a_real_phrase(tmp_path):
     assert rp["consistency_playable"] > 0.9
     assert all(p["consistency_playable"] > 0.85 for p in rp["phrases"].values())
     assert (out / "real_notes_confusion.png").stat().st_size > 10_000 and (out / "real_phrase.png").is_file()
+
+
+def test_a_bad_decoder_setting_is_refused_before_any_streaming(tmp_path, capsys):
+    real = data_dir("real/iowa_violin").parent
+    assert RA.main(["--model", "models/pretrained/default.onnx", "--real", str(real), "--out", str(tmp_path),
+                    "--decoder", "crossing=lots"]) == 2
+    assert "decoder setting crossing='lots': not a number" in capsys.readouterr().err
+    assert not (tmp_path / "real_audio.json").exists()

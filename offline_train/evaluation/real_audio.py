@@ -75,14 +75,14 @@ def rule_string(pitch_hz: np.ndarray) -> int:
         return L.NONE["string"]
 
 
-def real_notes(stepper, root: Path, held_out: tuple[str, ...], log=print) -> dict:
+def real_notes(stepper, root: Path, held_out: tuple[str, ...], log=print, decoder=None) -> dict:
     import csv
 
     rows = list(csv.DictReader((root / "notes.csv").open()))
     per_note = []
     for i, r in enumerate(rows):
         audio, sr = _audio(root / r["file"])
-        out = stream_audio(stepper, audio, sr)
+        out = stream_audio(stepper, audio, sr, decoder=decoder)
         pitch = out.pitch_hz
         got, rule = note_string(out.codes(), pitch), rule_string(pitch)
         per_note.append({"file": r["file"], "string": r["string"], "midi": int(r["midi"]),
@@ -135,7 +135,7 @@ def playable(ref_hz: np.ndarray) -> np.ndarray:
     return (f > 0) & (n >= L.VIOLIN_LOWEST_MIDI - 1) & (n <= L.VIOLIN_HIGHEST_MIDI + 1)
 
 
-def real_phrases(stepper, root: Path, log=print) -> dict:
+def real_phrases(stepper, root: Path, log=print, decoder=None) -> dict:
     """Per phrase and pooled over the voiced frames: raw pitch accuracy, consistency, and the ceiling of
     consistency (the share of voiced frames some violin fingering can play, :func:`playable`) with the
     consistency on those frames alone."""
@@ -143,7 +143,7 @@ def real_phrases(stepper, root: Path, log=print) -> dict:
     tot = {"voiced": 0, "rpa": 0, "consistency": 0, "playable": 0, "playable_consistent": 0}
     for wav in sorted(root.glob("violin_*.flac"), key=lambda p: int(p.stem.split("_")[1])):
         audio, sr = _audio(wav)
-        out = stream_audio(stepper, audio, sr)
+        out = stream_audio(stepper, audio, sr, decoder=decoder)
         pitch = out.pitch_hz
         ref = np.loadtxt(wav.with_suffix(".f0.csv"), delimiter=",", ndmin=2)
         r = reference_on_grid(ref, out.time)
@@ -170,7 +170,7 @@ def real_phrases(stepper, root: Path, log=print) -> dict:
 
 
 # ----------------------------------------------------------------------------- plots
-def plot(res: dict, stepper, phrase: Path, out: Path) -> list[Path]:
+def plot(res: dict, stepper, phrase: Path, out: Path, decoder=None) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -198,7 +198,7 @@ def plot(res: dict, stepper, phrase: Path, out: Path) -> list[Path]:
     plt.close(fig)
 
     audio, sr = _audio(phrase)
-    o = stream_audio(stepper, audio, sr)
+    o = stream_audio(stepper, audio, sr, decoder=decoder)
     pitch = o.pitch_hz
     ref = reference_on_grid(np.loadtxt(phrase.with_suffix(".f0.csv"), delimiter=",", ndmin=2), o.time)
     codes = o.codes()
@@ -237,10 +237,14 @@ def main(argv=None) -> int:
     ap.add_argument("--holdout", default="every-3", help="the sampler's held-out notes (the build's setting)")
     ap.add_argument("--out", type=Path, default=Path("runs/real"))
     ap.add_argument("--plot", type=Path, default=None, help="folder for the two pictures")
+    ap.add_argument("--decoder", nargs="+", default=[], metavar="NAME=VALUE",
+                    help="fingering decoder settings (realtime.fingering.DecoderConfig fields; default the "
+                         "engine's)")
     a = ap.parse_args(argv)
     from offline_train.dataset.render.sampler import resolve_sampler_holdout
 
     from .evaluate import EvalError, open_model_file
+    from .held_out_timbre import decoder_config
 
     root = a.real or default_data_root() / "real"
     try:
@@ -248,13 +252,15 @@ def main(argv=None) -> int:
             raise EvalError(f"{root}: expected iowa_violin/notes.csv and coler2011_violin/ (make fetch-data)")
         stepper = open_model_file(a.model, 60)
         held = resolve_sampler_holdout(root / "iowa_violin", a.holdout)
+        decoder = decoder_config(a.decoder)
     except (EvalError, ValueError) as e:
         print(f"real_audio: error: {e}", file=sys.stderr)
         return 2
     log = lambda m: print(m, file=sys.stderr)  # noqa: E731
     res = {"model": str(a.model), "real": str(root), "holdout": a.holdout,
-           "real_notes": real_notes(stepper, root / "iowa_violin", held, log),
-           "real_phrases": real_phrases(stepper, root / "coler2011_violin", log)}
+           "decoder": a.decoder,
+           "real_notes": real_notes(stepper, root / "iowa_violin", held, log, decoder),
+           "real_phrases": real_phrases(stepper, root / "coler2011_violin", log, decoder)}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "real_audio.json").write_text(json.dumps(res, indent=1))
     rn, rp = res["real_notes"], res["real_phrases"]
@@ -265,7 +271,7 @@ def main(argv=None) -> int:
           f"{rp['raw_pitch_acc']:.3f}, fingering-pitch consistency {rp['consistency']:.3f} (its ceiling "
           f"{rp['ceiling']:.3f}: the frames a violin can play; on those {rp['consistency_playable']:.3f})")
     if a.plot is not None:
-        for p in plot(res, stepper, root / "coler2011_violin" / "violin_1.flac", a.plot):
+        for p in plot(res, stepper, root / "coler2011_violin" / "violin_1.flac", a.plot, decoder):
             print(f"real_audio: wrote {p}")
     print(f"real_audio: {a.out / 'real_audio.json'}")
     return 0
