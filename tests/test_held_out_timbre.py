@@ -158,3 +158,9 @@ def test_the_decoder_replayed_over_cached_takes_is_the_engines_decoding(held_out
     assert "shift must be a finite number >= 0" in capsys.readouterr().err
     assert DT.main([*argv[:-3], "--grid", "shift"]) == 2
     assert "expected NAME=V1,V2" in capsys.readouterr().err
+    # without the rule (its pYIN is the slow part): a cache of its own, the same engine figures
+    bare = tmp_path / "bare.json"
+    assert DT.main(["--data", str(held_out_build), "--split", "test", "--model", str(MODEL), "--cache",
+                    str(tmp_path / "bare.npz"), "--no-rule", "--out", str(bare)]) == 0
+    (only,) = json.loads(bare.read_text())["rows"]
+    assert only["rule_frame_acc"] is None and only["frame_acc"] == row["frame_acc"]
