@@ -165,6 +165,33 @@ def pitch_cost(pitch: PitchStream, seconds: float = 10.0) -> dict:
     return {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1)}
 
 
+def decoder_cost(stepper, seconds: float = 10.0) -> dict:
+    """µs per frame of the fingering decoder (the engine's settings) on what the engine hears in the demo's
+    first ``seconds``: its pitch and the model's posteriors, recorded once, then decoded frame by frame."""
+    from .capture import model_rate_audio
+    from .engine import Engine
+    from .fingering import FingeringDecoder
+    from .record import Recorder
+    from .sources import Chunk
+
+    rate, hop = stepper.info.sample_rate, stepper.info.features.hop
+    x = model_rate_audio(DEMO_AUDIO)[: int(seconds * rate)]
+    rec = Recorder()
+    Engine(stepper, [rec], max_lag_s=None).run(
+        (Chunk(x[i : i + hop], 0.0, (i + hop) / rate) for i in range(0, len(x) - hop + 1, hop)), flush=True)
+    a = rec.arrays(stepper.fps)
+    post = [{h: a[f"post_{h}"][t] for h in L.HEADS} for t in range(len(a["pitch_hz"]))]
+    dec = FingeringDecoder(stepper.fps)
+    us = []
+    for t in range(1, len(post)):
+        f0, conf, p = float(a["pitch_hz"][t]), float(a["pitch_confidence"][t]), post[t - 1]
+        t0 = time.perf_counter()
+        dec.push(f0, conf, p)
+        us.append(1e6 * (time.perf_counter() - t0))
+    return {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1),
+            "decoded_share": round(dec.decoded / max(len(us), 1), 3)}
+
+
 def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[[], None] | None = None,
                  port: int | None = None) -> tuple[dict, np.ndarray]:
     """Paced replay of the looped demo for ``seconds``; returns the stats and the per-frame latencies (ms).
@@ -534,12 +561,17 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     pitch = PitchStream(stepper.info.features)
     res["pitch"] = {"tracker": "YIN, causal (realtime.pitch)", "lookahead_ms": pitch.cfg.lookahead_ms,
                     "window_ms": 1000 * pitch.window / pitch.sample_rate, "cost_us": pitch_cost(pitch)}
+    res["decoder"] = {"cost_us": decoder_cost(stepper)}
+    stepper.reset()
     hop, sr = stepper.info.features.hop, stepper.info.sample_rate
     res["algorithmic_latency_ms"] = 1000 * (hop + pitch.lookahead + stepper.lookahead * hop) / sr
     log(f"bench: model {model} ({res['weights']} weights); the pitch tracker looks "
         f"{pitch.cfg.lookahead_ms:g} ms past a frame ({res['pitch']['window_ms']:.0f} ms window, "
         f"{res['pitch']['cost_us']['p50']:.0f} µs a frame p50); algorithmic latency "
         f"{res['algorithmic_latency_ms']:.1f} ms (a hop, the pitch's and the model's look-ahead)")
+    dc = res["decoder"]["cost_us"]
+    log(f"bench: the fingering decoder: {dc['p50']:.0f} µs a frame p50, p99 {dc['p99']:.0f} "
+        f"({100 * dc['decoded_share']:.0f} % of the demo's frames decoded among a heard note's placements)")
     if "step" in todo:
         res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
         log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "

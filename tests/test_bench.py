@@ -47,6 +47,11 @@ def test_bench_only_some_parts(test_models, tmp_path, capsys):
     assert {"step_ms", "wakeup_floor_ms"} <= set(res)
     assert not {"replay", "realtime_factor", "streams"} & set(res)
     assert "step cost" in text and "floor" in text and "replay latency" not in text
+    # the pitch tracker's and the decoder's own costs are measured every time, on what the demo sounds
+    assert 0 < res["pitch"]["cost_us"]["p50"] <= res["pitch"]["cost_us"]["p99"]
+    dc = res["decoder"]["cost_us"]
+    assert 0 < dc["p50"] <= dc["p99"] and 0.5 < dc["decoded_share"] <= 1  # the demo is mostly heard notes
+    assert "the fingering decoder" in text
     assert not (out / "latency_histogram.png").exists()  # no replay, no histogram
     assert cli.main(["bench", "--model", str(test_models[0]), "--only", "step,speed", "--out", str(out)]) == 2
     assert "expected a comma-separated list of step, replay, rtf" in capsys.readouterr().err
