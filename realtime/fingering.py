@@ -73,19 +73,25 @@ _HAND_ST = FG.INDEX_NOMINAL_ST[_P].astype(np.float64)  # where the hand is, semi
 
 @dataclass(frozen=True)
 class DecoderConfig:
-    """The decoder's costs (in nats, against log posteriors) and timings."""
+    """The decoder's costs (in nats, against log posteriors) and timings.
 
-    shift: float = 2.0  # a change of hand position
+    The defaults were chosen on validation takes (``offline_train.evaluation.decoder_tuning``: the
+    validation split of ``make data``, its first 2 minutes each, the retrained default model) for string,
+    position and finger accuracy with each head's code changes at most 1.25 × the labels', then checked on
+    the real phrases' fingering–pitch consistency (README, *Hearing a real violin*).
+    """
+
+    shift: float = 3.0  # a change of hand position
     shift_per_st: float = 0.25  # and per semitone the hand travels
-    crossing: float = 0.6  # per string crossed
+    crossing: float = 1.5  # per string crossed
     hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
     note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
-    release_s: float = 0.0  # silence after a note: its fingering is held this long before "none"
+    release_s: float = 0.3  # silence after a note: its fingering is held this long before "none"
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
     harmonic_min_note_s: float = 0.05  # … this long when it lies an octave, a twelfth or two octaves away
-    harmonic_cost: float = math.inf  # placements of notes a tracker hears as this one cost this (inf: none)
-    smoothing_s: float = 0.0  # string and position posteriors averaged over about this long (0: the frame's)
+    harmonic_cost: float = 2.0  # placements of notes a tracker hears as this one cost this (inf: none)
+    smoothing_s: float = 0.2  # string and position posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
     strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand

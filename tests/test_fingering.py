@@ -102,7 +102,7 @@ def test_smoothed_posteriors_keep_one_frames_flicker_from_choosing_the_string():
     k = FingeringDecoder(FPS).min_note_frames
     frames = [(hz(74), 0.9, post(L.A, 0, sharp=0.9))] * 30 + [(hz(76), 0.9, post())] * (k - 1)
     frames += [(hz(76), 0.9, post(L.D, 3, sharp=0.99))] + [(hz(76), 0.9, post())] * 10
-    raw = run(FingeringDecoder(FPS), frames)
+    raw = run(FingeringDecoder(FPS, DecoderConfig(smoothing_s=0.0)), frames)
     avg = run(FingeringDecoder(FPS, DecoderConfig(smoothing_s=0.25)), frames)
     assert raw[30 + k - 1][0] == L.D and {g[0] for g in avg} == {L.A}
     assert all(76 in FG.pitches_of(*g) for g in raw[30 + k - 1:] + avg[30 + k - 1:])
@@ -113,7 +113,7 @@ def test_harmonic_relatives_believe_the_network_where_it_hears_another_register(
     # a tracker in a reverberant room hears D5 as G3, a twelfth below; the network clearly hears the A
     # string in 1st position, 3rd finger (D5)
     frames = [(hz(55), 0.9, post(L.A, 0, 3, sharp=0.95))] * 10
-    off = run(FingeringDecoder(FPS), frames)
+    off = run(FingeringDecoder(FPS, DecoderConfig(harmonic_cost=math.inf)), frames)
     on = run(FingeringDecoder(FPS, DecoderConfig(harmonic_cost=2.0)), frames)
     assert all(55 in FG.pitches_of(*g) for g in off) and {g[0] for g in off} == {L.G}
     assert set(on) == {(L.A, 0, 3)} and 74 in FG.pitches_of(*on[0])
@@ -185,7 +185,9 @@ def test_a_release_holds_the_fingering_through_a_short_silence_then_none():
     # a bow change: a 2-frame gap keeps the fingering, and the note goes on without a change
     got = run(FingeringDecoder(FPS, DecoderConfig(release_s=0.05)), frames[:7] + frames[:5])
     assert len(set(got)) == 1
-    assert run(FingeringDecoder(FPS), frames)[5:] == [none] * 6  # the default: none at once
+    assert run(FingeringDecoder(FPS, DecoderConfig(release_s=0.0)), frames)[5:] == [none] * 6  # none at once
+    default = FingeringDecoder(FPS)  # the engine's: 0.3 s, then none
+    assert default.release_frames == 18 and run(default, frames + [(0.0, 0.0, silent())] * 14)[-1] == none
 
 
 def test_low_confidence_and_pitches_off_the_violin_are_not_heard():
