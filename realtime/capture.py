@@ -54,7 +54,7 @@ from .osc import (
     decode_datagram,
 )
 
-MAX_ADDRESSES = 32  # distinct addresses counted by name; more are counted together
+MAX_ADDRESSES = 32  # distinct foreign addresses counted by name; more are counted together
 
 
 class _Run:
@@ -159,7 +159,9 @@ class Capture:
             except OscDecodeError as e:
                 reason = reason or str(e)
                 continue
-            key = m.address if m.address in self.counts or len(self.counts) < MAX_ADDRESSES else "(others)"
+            # our own addresses are always counted by name; others up to MAX_ADDRESSES of them
+            named = ours or m.address in self.counts or len(self.counts) < MAX_ADDRESSES
+            key = m.address if named else "(others)"
             self.counts[key] = self.counts.get(key, 0) + 1
             if ours and m.address in (ADDR_JOINTS, ADDR_PLAYING, ADDR_PITCH):
                 try:
