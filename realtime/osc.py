@@ -29,7 +29,14 @@ Per frame, in this order (``frame`` = frame number, ``time`` = media time in s):
   The first frame of a stream (after :meth:`OscOutput.reset`) counts as a change from nothing.
 
 Once a second (when the caller calls :meth:`OscOutput.send_status`):
-``/syncviolin/status f f f i`` — frames per second, latency p50 in ms, latency p99 in ms, dropped frames.
+``/syncviolin/status f f f i f s i i i s`` — frames per second, latency p50 in ms, latency p99 in ms,
+dropped frames, uptime in s, the input's state (``running``; later also ``waiting``, ``lost``: lowercase
+letters), bad blocks (audio blocks that failed in the engine), OSC send errors summed over the
+destinations, how many destinations fail now (a send error within :data:`FAILING_S`), and the destinations
+as one string of space-separated entries ``HOST:PORT=ERRORS``, ``HOST:PORT=ERRORS!KIND:SECONDS`` while
+failing (the last error's kind, e.g. ``ECONNREFUSED``, ``ENETUNREACH``, ``unresolved``, and whole seconds
+since it began failing); entries that would not fit in the datagram are left out and counted as ``+N``.
+The first four arguments are as they were before the others were added.
 
 Joint coordinates follow the coordinate preset (``models.skeleton.convert_coords``): ``zup`` native metres,
 ``unity`` (x, z, y) metres, ``unreal`` 100·(y, x, z) centimetres.
@@ -44,11 +51,15 @@ Every rejection is an :class:`OscDecodeError` whose text says what was expected;
 from __future__ import annotations
 
 import errno
+import ipaddress
 import math
 import socket
 import struct
+import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
 from functools import lru_cache
 from typing import Any, NamedTuple
 
@@ -280,14 +291,52 @@ def note_datagram(frame: int, time_s: float) -> bytes:
     return encode_message(ADDR_EVENT_NOTE, [int(frame), float(time_s)])
 
 
-def status_datagram(fps: float, p50_ms: float, p99_ms: float, dropped: int) -> bytes:
-    """``/syncviolin/status f f f i``: frames per second, latency p50 and p99 in ms, dropped frames."""
-    return encode_message(ADDR_STATUS, [float(fps), float(p50_ms), float(p99_ms), int(dropped)])
+STATUS_TAGS = ",fffifsiiis"  # the status message's type tags (module docstring)
+RESOLVE_PERIOD_S = 10.0  # s, how often hostname destinations are resolved again (and failed connects retried)
+FAILING_S = 2.0  # s, a destination with a send error this recently is failing; this long without one: healthy
+
+
+def status_datagram(fps: float, p50_ms: float, p99_ms: float, dropped: int, uptime_s: float = 0.0,
+                    input_state: str = "running", bad_blocks: int = 0, osc_errors: int = 0,
+                    failing: int = 0, destinations: Sequence[str] = ()) -> bytes:
+    """``/syncviolin/status f f f i f s i i i s`` (module docstring): fps, latency p50 and p99 in ms, dropped
+    frames, uptime s, input state, bad blocks, OSC send errors, failing destinations, then ``destinations``
+    (one compact entry each, :meth:`DestinationLink.compact`) joined by spaces — as many as fit in
+    :data:`MAX_DATAGRAM` bytes, the rest as ``+N`` (how many were left out)."""
+    if not (input_state.isascii() and input_state.isalpha() and input_state.islower()):
+        raise OscError(f"expected an input state of lowercase letters (e.g. 'running'), got {input_state!r}")
+    fixed = [float(fps), float(p50_ms), float(p99_ms), int(dropped), float(uptime_s), input_state,
+             int(bad_blocks), int(osc_errors), int(failing)]
+    room = MAX_DATAGRAM - len(encode_message(ADDR_STATUS, [*fixed, ""])) - 8  # 8: "+N" and its padding
+    parts: list[str] = []
+    used = -1
+    for k, entry in enumerate(destinations):
+        if used + 1 + len(entry.encode()) > room:
+            parts.append(f"+{len(destinations) - k}")
+            break
+        parts.append(entry)
+        used += 1 + len(entry.encode())
+    return encode_message(ADDR_STATUS, [*fixed, " ".join(parts)])
+
+
+def getaddrinfo(host: str, port: int) -> list:
+    """The resolver the destinations use (``socket.getaddrinfo`` for UDP; a test may replace it)."""
+    return socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+
+
+def _is_literal(host: str) -> bool:
+    """Whether ``host`` is an IP address written out (never resolved again) rather than a name."""
+    try:
+        ipaddress.ip_address(host.split("%", 1)[0])
+    except ValueError:
+        return False
+    return True
 
 
 @dataclass(frozen=True)
 class Destination:
-    """A UDP receiver, resolved once: ``host``, ``port``, address ``family``, the ``sockaddr`` to send to."""
+    """A UDP receiver: ``host``, ``port``, address ``family``, the ``sockaddr`` to send to (``family`` 0 and
+    ``sockaddr`` ``()`` while a hostname is not resolved: see :meth:`parse`)."""
 
     host: str
     port: int
@@ -295,8 +344,11 @@ class Destination:
     sockaddr: tuple
 
     @classmethod
-    def parse(cls, spec: str) -> Destination:
-        """``"HOST:PORT"`` (IPv6 as ``"[::1]:9000"``) → a resolved Destination; :class:`OscError` if not."""
+    def parse(cls, spec: str, resolve: bool = True) -> Destination:
+        """``"HOST:PORT"`` (IPv6 as ``"[::1]:9000"``) → a Destination, resolved now; :class:`OscError` if the
+        text is not one, or (``resolve``) the host does not resolve. ``resolve`` False: a hostname that does
+        not resolve gives an unresolved Destination instead (:attr:`resolved` False), for
+        :class:`OscOutput` to resolve later."""
         text = spec.strip()
         host, sep, port_text = text.rpartition(":")
         if not sep or not host or not port_text:
@@ -313,61 +365,253 @@ class Destination:
         if not 1 <= port <= 65535:
             raise OscError(f"expected the port of OSC destination {spec!r} in 1..65535, got {port}")
         try:
-            infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-        except (socket.gaierror, UnicodeError) as e:
-            raise OscError(f"could not resolve the host of OSC destination {spec!r}: {e}") from None
+            return cls(host, port, 0, ()).resolve()
+        except OscError:
+            if resolve or _is_literal(host) or not host.strip():
+                raise
+            return cls(host, port, 0, ())
+
+    def resolve(self) -> Destination:
+        """This destination with its host resolved now (a blocking DNS lookup for a hostname);
+        :class:`OscError` if it does not resolve to an IPv4 or IPv6 address."""
+        try:
+            infos = getaddrinfo(self.host, self.port)
+        except (socket.gaierror, UnicodeError, OSError) as e:
+            raise OscError(f"could not resolve the host of OSC destination {str(self)!r}: {e}") from None
         for family, _, _, _, sockaddr in infos:
             if family in (socket.AF_INET, socket.AF_INET6):
-                return cls(host, port, int(family), tuple(sockaddr))
-        raise OscError(f"expected an IPv4 or IPv6 host for OSC destination {spec!r}, got {host!r}")
+                return Destination(self.host, self.port, int(family), tuple(sockaddr))
+        raise OscError(f"expected an IPv4 or IPv6 host for OSC destination {str(self)!r}, got {self.host!r}")
+
+    @property
+    def resolved(self) -> bool:
+        return bool(self.family)
+
+    @property
+    def hostname(self) -> bool:
+        """Whether the host is a name (resolved again every :data:`RESOLVE_PERIOD_S`), not an address."""
+        return not _is_literal(self.host)
 
     def __str__(self) -> str:
         return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
 
 
-class OscOutput:
-    """Sends the engine's OSC to every destination: one non-blocking UDP socket per address family.
+def _error_kind(e: OSError) -> str:
+    """The errno name of a send error (``ECONNREFUSED``, ``ENETUNREACH``, …), or its type's name."""
+    return errno.errorcode.get(e.errno, type(e).__name__) if e.errno else type(e).__name__
 
-    Errors while sending (no receiver: ECONNREFUSED, ENETUNREACH, a full buffer: EAGAIN, …) are counted in
-    :attr:`stats` and never raised. ``stats``: ``datagrams`` and ``bytes`` handed to the OS (summed over
-    destinations), ``send_errors``, ``max_datagram`` (bytes), ``last_error`` (text, "" if none).
+
+class DestinationLink:
+    """One destination's socket and books: what was sent, the errors by kind, since when it fails.
+
+    Its own non-blocking UDP socket, *connected* to the destination's address, so that an ICMP "port
+    unreachable" from that receiver comes back on a later send to it (``ECONNREFUSED``), and to it only.
+    Where connecting fails (no route: ``ENETUNREACH``, ``EHOSTUNREACH``) it sends with ``sendto`` (each
+    send then fails with that error, counted) and connecting is tried again by :meth:`OscOutput.refresh`.
+    A hostname not resolved (yet) sends nothing: each datagram counts as an ``unresolved`` error.
+
+    ``route``: (socket, None: connected | address for ``sendto``) or None (unresolved), replaced whole by
+    the refresh thread, read once per send by the engine's. Counters: ``sent``, ``bytes``, ``errors`` (by
+    kind), ``resolve_failures``; ``last_error`` text; failing while the last error is under
+    :data:`FAILING_S` old, since ``failing_since`` (:func:`time.monotonic`).
+    """
+
+    def __init__(self, dest: Destination) -> None:
+        self.dest = dest
+        self.name = str(dest)
+        self.route: tuple[socket.socket, tuple | None] | None = None
+        self.sent = 0
+        self.bytes = 0
+        self.errors: dict[str, int] = {}
+        self.resolve_failures = 0
+        self.last_error = ""
+        self.kind = ""  # the last send error's kind
+        self.failing_since: float | None = None
+        self.last_error_at = -math.inf
+        self.resolved_at: float | None = None
+
+    # ------------------------------------------------------------ the engine thread
+    def failed(self, kind: str, text: str, n: int = 1) -> None:
+        """``n`` datagrams not sent for one reason (``kind``: an errno name, or ``unresolved``)."""
+        self.errors[kind] = self.errors.get(kind, 0) + n
+        now = time.monotonic()
+        if now - self.last_error_at > FAILING_S:
+            self.failing_since = now
+        self.last_error_at = now
+        self.last_error, self.kind = text, kind
+
+    # ------------------------------------------------------------ reports
+    @property
+    def error_count(self) -> int:
+        return sum(self.errors.values())
+
+    def failing(self, now: float | None = None) -> bool:
+        """Whether this destination had a send error within the last :data:`FAILING_S`."""
+        return (time.monotonic() if now is None else now) - self.last_error_at <= FAILING_S
+
+    def compact(self, now: float | None = None) -> str:
+        """``NAME=ERRORS``, while failing ``NAME=ERRORS!KIND:SECONDS`` (the last error's kind, how long it has
+        been failing, whole seconds): one destination in the status message."""
+        now = time.monotonic() if now is None else now
+        text = f"{self.name}={self.error_count}"
+        if self.failing(now) and self.failing_since is not None:
+            text += f"!{self.kind}:{int(now - self.failing_since)}"
+        return text
+
+    def to_json(self, now: float | None = None) -> dict:
+        """This destination's books for ``--json-stats`` (times as ISO 8601 wall-clock, seconds)."""
+        now = time.monotonic() if now is None else now
+        failing = self.failing(now) and self.failing_since is not None
+        since = None
+        if failing:
+            wall = datetime.now(timezone.utc) - timedelta(seconds=now - self.failing_since)
+            since = wall.isoformat(timespec="seconds")
+        route = self.route
+        address = None
+        if route is not None:
+            address = self.dest.sockaddr[0] if route[1] is None else route[1][0]
+        return {"destination": self.name, "address": address, "sent": self.sent, "bytes": self.bytes,
+                "errors": self.error_count, "errors_by_kind": dict(self.errors),
+                "resolve_failures": self.resolve_failures, "last_error": self.last_error,
+                "failing": failing, "failing_since": since,
+                "failing_s": round(now - self.failing_since, 1) if failing else None}
+
+
+class OscOutput:
+    """Sends the engine's OSC to every destination, each on its own connected non-blocking UDP socket
+    (:class:`DestinationLink`).
+
+    Errors while sending (a receiver gone: ECONNREFUSED; no route: ENETUNREACH, EHOSTUNREACH; a full
+    buffer: EAGAIN; a hostname that does not resolve) are counted per destination and never raised; the
+    other destinations still get every datagram. Hostname destinations (and those whose connect failed)
+    are resolved (connected) again every ``resolve_period_s`` in a background thread — never in
+    the send — so a receiver that comes back under a new address is found again; a hostname that does
+    not resolve keeps its last address. ``stats``: ``datagrams`` and ``bytes`` handed to the OS (summed over
+    destinations), ``send_errors``, ``max_datagram`` (bytes), ``last_error`` (text, "" if none),
+    ``failing`` (how many destinations fail now), ``destinations`` (:meth:`DestinationLink.to_json` each).
     An empty destination list is allowed: nothing is sent. Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, destinations: list[Destination], profile: str = "frame", coords: str = "zup") -> None:
+    def __init__(self, destinations: list[Destination], profile: str = "frame", coords: str = "zup",
+                 resolve_period_s: float | None = RESOLVE_PERIOD_S) -> None:
         self.encoder = FrameEncoder(profile, coords)
         self.profile, self.coords = profile, coords
         self.destinations = list(destinations)
-        self._sockets: dict[int, socket.socket] = {}
-        for d in self.destinations:
-            if d.family not in self._sockets:
-                s = socket.socket(d.family, socket.SOCK_DGRAM)
-                s.setblocking(False)
-                if d.family == socket.AF_INET:
-                    s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)  # allow x.x.x.255 receivers
-                self._sockets[d.family] = s
-        self._targets = [(self._sockets[d.family], d.sockaddr, str(d)) for d in self.destinations]
+        self.links = [DestinationLink(d) for d in self.destinations]
+        self._lock = threading.Lock()  # the refresh's: routes are replaced, retired sockets closed
+        self._retired: list[socket.socket] = []  # sockets replaced: closed at the next refresh
+        self._closed = False
+        for link in self.links:
+            if link.dest.resolved:
+                self._connect(link, link.dest)
         self._prev_codes: list[int] | None = None
-        self.stats: dict = {"datagrams": 0, "bytes": 0, "send_errors": 0, "max_datagram": 0, "last_error": ""}
+        self._max_datagram = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.resolve_period_s = resolve_period_s
+        if resolve_period_s is not None and any(self._needs_refresh(k) for k in self.links):
+            if not resolve_period_s > 0:
+                raise OscError(f"expected a resolve period > 0 s, got {resolve_period_s}")
+            self._thread = threading.Thread(target=self._refresh_loop, name="syncviolin-osc-resolve",
+                                            daemon=True)
+            self._thread.start()
 
+    @staticmethod
+    def _needs_refresh(link: DestinationLink) -> bool:
+        return link.dest.hostname or link.route is None or link.route[1] is not None
+
+    def _connect(self, link: DestinationLink, dest: Destination) -> None:
+        """A new socket for ``link``, connected to ``dest``'s address (or for ``sendto`` where that fails)."""
+        sock = socket.socket(dest.family, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        if dest.family == socket.AF_INET:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)  # allow x.x.x.255 receivers
+        target: tuple | None = None
+        try:
+            sock.connect(dest.sockaddr)
+        except OSError as e:
+            target = dest.sockaddr
+            link.last_error = f"{_error_kind(e)} {e.strerror or e} (connecting; sending anyway)"
+        old = link.route
+        link.dest, link.route, link.resolved_at = dest, (sock, target), time.monotonic()
+        if old is not None:
+            self._retired.append(old[0])
+
+    # ------------------------------------------------------------ the refresh thread
+    def refresh(self) -> None:
+        """Resolve every hostname destination again and reconnect those whose address changed or whose
+        connect failed (blocking DNS: called by the background thread, or by a test)."""
+        with self._lock:
+            if self._closed:
+                return
+            retired, self._retired = self._retired, []
+            for s in retired:  # replaced at least one refresh ago: no send uses them any more
+                s.close()
+            for link in self.links:
+                dest = link.dest
+                if dest.hostname:
+                    try:
+                        new = dest.resolve()
+                    except OscError as e:
+                        link.resolve_failures += 1
+                        kept = f"; sending to its last address {dest.sockaddr[0]}" if dest.resolved else ""
+                        link.last_error = f"unresolved {e}{kept}"
+                        continue
+                    if new.sockaddr != dest.sockaddr or link.route is None:
+                        self._connect(link, new)
+                        continue
+                if link.route is not None and link.route[1] is not None:
+                    self._connect(link, link.dest)
+
+    def _refresh_loop(self) -> None:
+        assert self.resolve_period_s is not None
+        while not self._stop.wait(self.resolve_period_s):
+            try:
+                self.refresh()
+            except Exception as e:  # the refresh must never end: the stream goes on with what it has
+                for link in self.links:
+                    link.last_error = f"refresh {type(e).__name__}: {e}"
+
+    # ------------------------------------------------------------ sending
     def _send(self, datagrams: list[bytes]) -> None:
-        st = self.stats
         for d in datagrams:
             n = len(d)
             if n > MAX_DATAGRAM:  # cannot happen by construction; never send one
                 raise OscError(f"an OSC datagram of {n} bytes; expected at most {MAX_DATAGRAM}")
-            if n > st["max_datagram"]:
-                st["max_datagram"] = n
-            for sock, addr, name in self._targets:
+            if n > self._max_datagram:
+                self._max_datagram = n
+        for link in self.links:
+            route = link.route
+            if route is None:
+                link.failed("unresolved", f"unresolved {link.name}: the host does not resolve (yet)",
+                            len(datagrams))
+                continue
+            sock, addr = route
+            for d in datagrams:
                 try:
-                    sock.sendto(d, addr)
+                    if addr is None:
+                        sock.send(d)
+                    else:
+                        sock.sendto(d, addr)
                 except OSError as e:
-                    st["send_errors"] += 1
-                    code = errno.errorcode.get(e.errno or 0, str(e.errno))
-                    st["last_error"] = f"{name}: {code} {e.strerror or e}"
+                    kind = _error_kind(e)
+                    link.failed(kind, f"{kind} {e.strerror or e}")
                 else:
-                    st["datagrams"] += 1
-                    st["bytes"] += n
+                    link.sent += 1
+                    link.bytes += len(d)
+
+    @property
+    def stats(self) -> dict:
+        """The books of all destinations together, and of each (the class docstring)."""
+        now = time.monotonic()
+        last = max(self.links, key=lambda k: k.last_error_at, default=None)
+        last_text = f"{last.name}: {last.last_error}" if last is not None and last.last_error else ""
+        return {"datagrams": sum(k.sent for k in self.links), "bytes": sum(k.bytes for k in self.links),
+                "send_errors": sum(k.error_count for k in self.links), "max_datagram": self._max_datagram,
+                "last_error": last_text,
+                "failing": sum(k.failing(now) for k in self.links),
+                "destinations": [k.to_json(now) for k in self.links]}
+
 
     def send_frame(self, frame: int, time_s: float, joints: np.ndarray, codes: np.ndarray,
                    confidence: np.ndarray, onset: bool = False, held: list[int] | None = None,
@@ -392,18 +636,34 @@ class OscOutput:
         """Send ``/syncviolin/event/note``: an onset at ``frame``, media time ``time_s`` s."""
         self._send([note_datagram(frame, time_s)])
 
-    def send_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int) -> None:
-        """Send ``/syncviolin/status``: fps, latency p50 and p99 in ms, dropped frames (once a second)."""
-        self._send([status_datagram(fps, p50_ms, p99_ms, dropped)])
+    def send_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int, *, uptime_s: float = 0.0,
+                    input_state: str = "running", bad_blocks: int = 0) -> None:
+        """Send ``/syncviolin/status`` (once a second): fps, latency p50 and p99 in ms, dropped frames, uptime
+        in s, the input's state, bad blocks, then this output's own books: send errors over all
+        destinations, how many fail now, and each one compactly (:meth:`DestinationLink.compact`)."""
+        now = time.monotonic()
+        self._send([status_datagram(fps, p50_ms, p99_ms, dropped, uptime_s, input_state, bad_blocks,
+                                    sum(k.error_count for k in self.links),
+                                    sum(k.failing(now) for k in self.links),
+                                    [k.compact(now) for k in self.links])])
 
     def reset(self) -> None:
         """Forget the previous frame's codes: the next frame starts a new stream (its events are sent)."""
         self._prev_codes = None
 
     def close(self) -> None:
-        """Close the sockets; later sends are counted as errors."""
-        for s in self._sockets.values():
-            s.close()
+        """Stop the refresh thread and close the sockets; later sends are counted as errors."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        with self._lock:
+            self._closed = True
+            for link in self.links:
+                if link.route is not None:
+                    link.route[0].close()
+            for s in self._retired:
+                s.close()
+            self._retired = []
 
     def __enter__(self) -> OscOutput:
         return self
@@ -623,7 +883,9 @@ EXPECTED: dict[str, tuple[str, str, str]] = {
     ADDR_JOINTS: (_JOINTS_TAGS, f"i f f×{3 * N_JOINTS}", f"frame, time, x y z of {N_JOINTS} joints"),
     ADDR_PLAYING: (",ifiiiiffff", "i f i i i i f f f f", "frame, time, 4 codes, 4 confidences"),
     ADDR_PITCH: (",ifff", "i f f f", "frame, time, f0 Hz, confidence"),
-    ADDR_STATUS: (",fffi", "f f f i", "fps, latency p50 ms, p99 ms, dropped frames"),
+    ADDR_STATUS: (",fffifsiiis", "f f f i f s i i i s",
+                  "fps, latency p50 ms, p99 ms, dropped frames, uptime s, input state, bad blocks, "
+                  "OSC errors, failing destinations, destinations"),
     ADDR_EVENT_BOW: (",ifs", "i f s", "frame, time, up | down"),
     ADDR_EVENT_STRING: (",ifs", "i f s", "frame, time, E | A | D | G"),
     ADDR_EVENT_NOTE: (",if", "i f", "frame, time"),
@@ -638,6 +900,18 @@ def _finite(address: str, vals: Sequence[float], what: str) -> None:
         raise OscDecodeError(f"{_addr(address)}: expected finite {what}, got NaN or infinity")
 
 
+def _check_status(address: str, args: tuple) -> None:
+    dropped, uptime, state, counters = args[3], args[4], args[5], (args[3], *args[6:9])
+    if min(counters) < 0:
+        raise OscDecodeError(f"{address}: expected dropped frames, bad blocks, OSC errors and failing "
+                             f"destinations ≥ 0, got {dropped}, {args[6]}, {args[7]}, {args[8]}")
+    if not (math.isfinite(uptime) and uptime >= 0):
+        raise OscDecodeError(f"{address}: expected an uptime ≥ 0 s, got {uptime!r}")
+    if not (state and state.isalpha() and state.islower() and state.isascii()):
+        raise OscDecodeError(f"{address}: expected an input state of lowercase letters (running, …), "
+                             f"got {_short(state)}")
+
+
 def check_message(msg: Message) -> bool:
     """Check a message on one of the engine's addresses (module docstring) against what it must carry.
 
@@ -646,7 +920,8 @@ def check_message(msg: Message) -> bool:
     another count or type), a negative frame number, a time, joint coordinate, confidence or f0 that is
     NaN or infinite, a code outside its head's classes, an f0 outside 0…1e6 Hz or a pitch confidence
     outside 0…1, or an event value that is not one of its classes. ``/syncviolin/status`` may carry NaN
-    latencies (none measured yet).
+    latencies (none measured yet); its counters must be ≥ 0, its uptime finite and ≥ 0, its input state
+    lowercase letters.
     """
     address, tags, args = msg
     if address.startswith(ADDR_JOINT):
@@ -662,6 +937,7 @@ def check_message(msg: Message) -> bool:
         _finite(address, args, "coordinates")
         return True
     if address == ADDR_STATUS:
+        _check_status(address, args)
         return True
     if args[0] < 0:
         raise OscDecodeError(f"{_addr(address)}: expected a frame number ≥ 0, got {args[0]}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import queue
+import re
 import shutil
 import socket
 import subprocess
@@ -292,7 +293,7 @@ def test_a_frame_in_order_then_note_and_status(receiver, frame_data):
     with OscOutput([receiver.dest], profile="frame", coords="unreal") as out:
         out.send_frame(10, 0.25, joints, codes, conf)
         out.send_note_onset(10, 0.25)
-        out.send_status(59.75, 2.5, 7.25, 4)
+        out.send_status(59.75, 2.5, 7.25, 4, uptime_s=12.5, bad_blocks=3)
         grams = receiver.take(6)
         assert out.stats["datagrams"] == 6 and out.stats["send_errors"] == 0
         assert out.stats["max_datagram"] == 1160 and out.stats["bytes"] == sum(map(len, grams))
@@ -303,7 +304,8 @@ def test_a_frame_in_order_then_note_and_status(receiver, frame_data):
     np.testing.assert_allclose(np.reshape(msgs[0].params[2:], (75, 3)), 100 * joints[:, [1, 0, 2]], rtol=1e-7)
     assert msgs[2].params == [10, 0.25, "down"] and msgs[3].params == [10, 0.25, "D"]
     assert msgs[4].params == [10, 0.25]
-    assert msgs[5].params == [59.75, 2.5, 7.25, 4] and type_tags(grams[5]) == [",fffi"]
+    assert msgs[5].params == [59.75, 2.5, 7.25, 4, 12.5, "running", 3, 0, 0, f"{receiver.dest}=0"]
+    assert type_tags(grams[5]) == [",fffifsiiis"]
 
 
 def test_several_destinations_get_the_same_datagrams(frame_data):
@@ -401,6 +403,9 @@ class FailingSocket:
     def setsockopt(self, *args) -> None:
         pass
 
+    def connect(self, addr) -> None:
+        raise OSError(errno.ENETUNREACH, "Network is unreachable")
+
     def sendto(self, data: bytes, addr) -> int:
         self.n += 1
         if self.n % 4:
@@ -487,10 +492,10 @@ def test_liblo_oscdump_reads_every_kind(frame_data):
         reader.until(lambda s: "/syncviolin/status" in s, poke=lambda: out.send_status(1.0, 0.0, 0.0, 0))
         out.send_frame(77, 1.25, joints, codes, conf, pitch=(440.0, 0.875))
         out.send_note_onset(77, 1.25)
-        out.send_status(59.5, 1.5, 3.25, 2)
+        out.send_status(59.5, 1.5, 3.25, 2, uptime_s=61.0, bad_blocks=1)
         out2 = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="joints")
         out2.send_frame(78, 1.5, joints, codes, conf, pitch=(0.0, 0.125))
-        lines = reader.until(lambda s: "fffi 59.5" in s)
+        lines = reader.until(lambda s: "fffifsiiis 59.5" in s)
         lines += reader.until(lambda s: "/syncviolin/pitch" in s and " 78 " in s)
         out.close()
         out2.close()
@@ -510,7 +515,11 @@ def test_liblo_oscdump_reads_every_kind(frame_data):
     assert rows["/syncviolin/event/bow"][0] == ("ifs", ["77", "1.250000", '"down"'])
     assert rows["/syncviolin/event/string"][0] == ("ifs", ["77", "1.250000", '"D"'])
     assert rows["/syncviolin/event/note"] == [("if", ["77", "1.250000"])]
-    assert rows["/syncviolin/status"][-1] == ("fffi", ["59.500000", "1.500000", "3.250000", "2"])
+    tags, vals = rows["/syncviolin/status"][-1]  # OSC errors: the pokes refused before oscdump listened
+    assert tags == "fffifsiiis" and vals[:7] == ["59.500000", "1.500000", "3.250000", "2", "61.000000",
+                                                 '"running"', "1"]
+    assert re.fullmatch(rf'"127\.0\.0\.1:{port}={vals[7]}(!ECONNREFUSED:\d+)?"', vals[9]), vals
+    assert vals[8] == ("1" if "!" in vals[9] else "0")
     for k, name in enumerate(NAMES):  # the joints profile's bundles, unpacked by liblo
         (tags, vals), = rows[f"/syncviolin/joint/{name}"]
         assert tags == "fff"
@@ -533,7 +542,7 @@ def run_pd(args: list[str], port: int, frame_data, cwd: Path | None = None,
         out.send_frame(321, 5.5, joints, codes, conf, pitch=(440.0, 0.875))
         out.send_frame(322, 5.5 + 1 / 64, joints, np.array([0, 3, 0, 12]), conf, pitch=(0.0, 0.125))
         out.send_note_onset(322, 5.5 + 1 / 64)
-        out.send_status(59.5, 1.25, 3.5, 2)
+        out.send_status(59.5, 1.25, 3.5, 2, uptime_s=30.5, bad_blocks=1)
         lines = first + reader.until(lambda s: s.startswith("syncviolin: status fps 59.5"))
         out.close()
     finally:
@@ -555,8 +564,20 @@ PD_EXPECTED = [
     "syncviolin: event bow 322 5.51562 up",
     "syncviolin: event string 322 5.51562 G",
     "syncviolin: event note 322 5.51562",
-    "syncviolin: status fps 59.5 p50_ms 1.25 p99_ms 3.5 dropped 2",
+    "syncviolin: status fps 59.5 p50_ms 1.25 p99_ms 3.5 dropped 2 uptime 30.5 input running bad_blocks 1 "
+    "osc_errors N failing N destinations 127.0.0.1:PORT=N",
 ]
+
+
+def assert_pd_log(log: list[str], port: int) -> None:
+    """The patch logged :func:`run_pd`'s messages sent to ``port``: PD_EXPECTED, where the status's OSC
+    errors are those of the pokes sent before Pd listened (refused: ECONNREFUSED, or none)."""
+    got = log[-len(PD_EXPECTED):]
+    assert got[:-1] == PD_EXPECTED[:-1]
+    m = re.fullmatch(r"(.* bad_blocks 1) osc_errors (\d+) failing ([01]) "
+                     r"destinations 127\.0\.0\.1:(\d+)=(\d+)(!ECONNREFUSED:\d+)?", got[-1])
+    assert m and m[1] == PD_EXPECTED[-1].split(" osc_errors")[0] and m[4] == str(port), got[-1]
+    assert m[2] == m[5] and (m[3] == "1") == (m[6] is not None), got[-1]
 
 
 @pytest.mark.integration
@@ -569,7 +590,7 @@ def test_pure_data_receiver_patch_as_an_abstraction_with_the_port_argument(tmp_p
     lines = run_pd(["-path", str(PD_PATCH.parent), "-open", str(main)], port, frame_data,
                    keep=("syncviolin: ", "pitch-sent: "))
     log = [s for s in lines if s.startswith("syncviolin: ")]
-    assert log[-len(PD_EXPECTED):] == PD_EXPECTED
+    assert_pd_log(log, port)
     sent = [s for s in lines if s.startswith("pitch-sent: ")]  # [r syncviolin-pitch]: f0, confidence
     assert sent == ["pitch-sent: 440 0.875", "pitch-sent: 0 0.125"]
 
@@ -579,4 +600,4 @@ def test_pure_data_receiver_patch_as_an_abstraction_with_the_port_argument(tmp_p
 def test_pure_data_receiver_patch_opened_with_the_port_sent(frame_data):
     port = free_udp_port()
     lines = run_pd(["-open", str(PD_PATCH), "-send", f"syncviolin-port {port}"], port, frame_data)
-    assert lines[-len(PD_EXPECTED):] == PD_EXPECTED
+    assert_pd_log(lines, port)
