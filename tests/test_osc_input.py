@@ -35,6 +35,7 @@ from realtime.osc import (
     encode_bundle,
     encode_message,
     pitch_datagram,
+    status_datagram,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,6 +108,14 @@ def bad_datagrams(rng: np.random.Generator, far: bool = True) -> list[tuple[str,
                                                                                0.5))),
         ("pitch, two arguments", encode_message("/syncviolin/pitch", [5, 0.25])),
         ("status as strings", encode_message("/syncviolin/status", ["60", "1", "2", "0"])),
+        ("status of four arguments (before uptime, input and errors)",
+         encode_message("/syncviolin/status", [60.0, 1.0, 2.0, 0])),
+        ("status, negative bad blocks", encode_message("/syncviolin/status",
+                                                       [60.0, 1.0, 2.0, 0, 5.0, "running", -1, 0, 0, ""])),
+        ("status, NaN uptime", encode_message("/syncviolin/status",
+                                              [60.0, 1.0, 2.0, 0, math.nan, "running", 0, 0, 0, ""])),
+        ("status, terminal escapes as the input state", encode_message(
+            "/syncviolin/status", [60.0, 1.0, 2.0, 0, 5.0, "\x1b[2Jrunning", 0, 0, 0, ""])),
         ("event, unknown value", encode_message("/syncviolin/event/bow", [1, 0.5, "sideways"])),
         ("event, huge string", raw_message("/syncviolin/event/bow", ",ifs",
                                            struct.pack(">if", 1, 0.5) + b"u" * 60001 + b"\0\0\0")),
@@ -130,7 +139,8 @@ def bad_datagrams(rng: np.random.Generator, far: bool = True) -> list[tuple[str,
                                            MAX_BUNDLE_DEPTH + 1)),
         ("bundles nested 2000 deep", nested(b"/x\0\0", 2000)),
         ("bundle, a bad message beside a good one", encode_bundle([
-            encode_message("/syncviolin/status", [60.0, 1.0, 2.0, 0]), encode_message(ADDR_JOINTS, ["x"])])),
+            status_datagram(60.0, 1.0, 2.0, 0, 5.0, "running", 0, 1, 1, ["127.0.0.1:9000=1!ECONNREFUSED:3"]),
+            encode_message(ADDR_JOINTS, ["x"])])),
     ]
     if far:
         out += [("joints of frame 2147483647", joints_message(INT32_MAX)),

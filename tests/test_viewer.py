@@ -217,7 +217,9 @@ def test_sse_sends_the_newest_frame_as_json(viewer):
         f = ev["frame"]
         assert ev["seq"] == 1 and f["index"] == 42 and f["codes"] == CODES and f["confidence"] == CONF
         assert np.allclose(f["joints"], POSE, atol=1e-4)
-        assert ev["status"] == {"fps": 59.9, "p50_ms": 3.25, "p99_ms": 7.5, "dropped": 2}
+        assert ev["status"] == {"fps": 59.9, "p50_ms": 3.25, "p99_ms": 7.5, "dropped": 2, "uptime_s": 0.0,
+                                "input": "running", "bad_blocks": 0, "osc_errors": 0, "failing": 0,
+                                "destinations": ""}
     finally:
         conn.close()
 
@@ -355,7 +357,7 @@ def test_osc_listener_publishes_frames(viewer, profile):
         out = OscOutput([Destination.parse(f"127.0.0.1:{lis.port}")], profile=profile, coords="unreal")
         try:
             out.send_frame(5, 0.25, POSE, np.array(CODES, np.int8), np.array(CONF), pitch=(587.5, 0.75))
-            out.send_status(60.0, 3.5, 8.0, 4)
+            out.send_status(60.0, 3.5, 8.0, 4, uptime_s=90.5, bad_blocks=1)
         finally:
             out.close()
         client = SimpleUDPClient("127.0.0.1", lis.port)
@@ -374,7 +376,9 @@ def test_osc_listener_publishes_frames(viewer, profile):
         assert st["seq"] == 1 and f["pitch_hz"] == 587.5 and f["pitch_confidence"] == 0.75
         assert np.allclose(f["confidence"], CONF, atol=1e-6)
         assert np.allclose(f["joints"], POSE, atol=1e-4)  # back in the native frame
-        assert st["status"] == {"fps": 60.0, "p50_ms": 3.5, "p99_ms": 8.0, "dropped": 4}
+        assert st["status"] == {"fps": 60.0, "p50_ms": 3.5, "p99_ms": 8.0, "dropped": 4, "uptime_s": 90.5,
+                                "input": "running", "bad_blocks": 1, "osc_errors": 0, "failing": 0,
+                                "destinations": f"127.0.0.1:{lis.port}=0"}
         unreal = S.convert_coords(POSE, "unreal").ravel().tolist()
         client.send_message("/syncviolin/joints", [9, 0.5, *unreal])
         client.send_message("/syncviolin/playing", [9, 0.5, 0, 0, 0, 0, 1.0, 1.0, 1.0, 1.0])

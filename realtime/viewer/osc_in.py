@@ -13,7 +13,8 @@ Understood (python-osc's UDP server, bundles included; handled one datagram at a
   ``pitch_confidence``; :meth:`ViewerServer.set_pitch`); a frame is published with the last pitch heard
   until its own arrives (none before the first: ``null``);
 - ``/syncviolin/event/note i f`` — the next published frame carries ``onset: true``;
-- ``/syncviolin/status f f f i`` — fps, latency p50 ms, latency p99 ms, dropped frames.
+- ``/syncviolin/status f f f i f s i i i s`` — fps, latency p50 ms, latency p99 ms, dropped frames, uptime s,
+  input state, bad blocks, OSC send errors, failing destinations, destinations (:mod:`realtime.osc`).
 
 Each datagram is read by :func:`realtime.osc.decode_datagram` and each message on the engine's addresses
 checked by :func:`realtime.osc.check_message`: a datagram that does not decode, or holds a message with
@@ -187,8 +188,11 @@ class OscListener:
         elif address.startswith(ADDR_JOINT):
             self._joint(address[len(ADDR_JOINT):], args)
         elif address == ADDR_STATUS:
-            fps, p50, p99, dropped = args
-            self.viewer.set_status(float(fps), float(p50), float(p99), int(dropped))
+            fps, p50, p99, dropped, uptime, state, bad_blocks, osc_errors, failing, destinations = args
+            self.viewer.set_status(float(fps), float(p50), float(p99), int(dropped), uptime_s=float(uptime),
+                                   input_state=str(state), bad_blocks=int(bad_blocks),
+                                   osc_errors=int(osc_errors), failing=int(failing),
+                                   destinations=str(destinations))
         elif address == ADDR_NOTE:
             self._onset = True
         elif address.startswith(ADDR_EVENT):

@@ -29,7 +29,9 @@ An event's JSON::
                "codes": [bow, string, finger, position], "confidence": [c × 4], "onset": false,
                "pitch_hz": 440.2, "pitch_confidence": 0.93,  # heard f0 (0: unvoiced; null: none heard)
                "latency_ms": 3.1} | null,
-     "status": {"fps": 60.0, "p50_ms": 3.0, "p99_ms": 6.2, "dropped": 0} | null,
+     "status": {"fps": 60.0, "p50_ms": 3.0, "p99_ms": 6.2, "dropped": 0, "uptime_s": 12.0,
+                "input": "running", "bad_blocks": 0, "osc_errors": 0, "failing": 0,
+                "destinations": "127.0.0.1:9000=0"} | null,
      "bad_datagrams": 0}              # OSC datagrams rejected by `syncviolin view` (null in the engine)
 """
 
@@ -240,10 +242,16 @@ class ViewerServer:
             self._cond.notify_all()
         return True
 
-    def set_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int) -> None:
-        """The engine's status as sent (frames/s, end-to-end latency p50/p99 in ms, dropped frames)."""
+    def set_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int, *, uptime_s: float = 0.0,
+                   input_state: str = "running", bad_blocks: int = 0, osc_errors: int = 0, failing: int = 0,
+                   destinations: str = "") -> None:
+        """The engine's status as sent (frames/s, end-to-end latency p50/p99 in ms, dropped frames, uptime in
+        s, the input's state, bad blocks, OSC send errors, failing destinations and the destinations' compact
+        text: ``/syncviolin/status`` in :mod:`realtime.osc`)."""
         status = {"fps": _finite(fps), "p50_ms": _finite(p50_ms), "p99_ms": _finite(p99_ms),
-                  "dropped": int(dropped)}
+                  "dropped": int(dropped), "uptime_s": _finite(uptime_s), "input": str(input_state),
+                  "bad_blocks": int(bad_blocks), "osc_errors": int(osc_errors), "failing": int(failing),
+                  "destinations": str(destinations)}
         with self._cond:
             self._status = status
             self._version += 1

@@ -2,7 +2,8 @@
 //
 // Data: /skeleton.json (joint names, parents, label classes) once, then /events (Server-Sent Events),
 // each event {seq, frame: {index, time_s, joints[75][3], codes[4], confidence[4], onset, pitch_hz,
-// pitch_confidence, latency_ms}, status: {fps, p50_ms, p99_ms, dropped}, bad_datagrams (syncviolin
+// pitch_confidence, latency_ms}, status: {fps, p50_ms, p99_ms, dropped, uptime_s, input, bad_blocks,
+// osc_errors, failing, destinations} (only the first four are drawn), bad_datagrams (syncviolin
 // view's rejected OSC datagrams; null in the engine's view)}. Joints are metres in the native frame:
 // z up, x to the performer's right, y forward (towards the audience), origin on the floor between the
 // feet. pitch_hz is the heard f0 (0: unvoiced; null or absent: none heard).
