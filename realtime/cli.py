@@ -11,10 +11,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import logging.handlers
 import math
+import os
 import sys
 import threading
 import time
+from contextlib import contextmanager, nullcontext
+from datetime import datetime
 from pathlib import Path
 
 from models import labels as L
@@ -30,6 +35,11 @@ from .pitch import PitchConfig, PitchStream
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
 DEFAULT_HTTP = "127.0.0.1:8765"
+LOG_MAX_BYTES = 10 * 2**20  # --log-file's default size before it rotates
+LOG_BACKUPS = 5  # … and how many rotated files are kept
+LOG_FILE_STATUS_S = 60.0  # s, a status line into --log-file this often (when stderr does not get them)
+LOG = logging.getLogger("syncviolin")  # run, replay, infer: stderr (and --log-file)
+LOG_FILE = logging.getLogger("syncviolin.file")  # --log-file only (the status lines stderr does not get)
 
 
 # ---------------------------------------------------------------- options
@@ -72,7 +82,15 @@ def _add_output(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=None, help="frames per second sent (default: the model fps)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.add_argument("--json-stats", type=Path, default=None, metavar="FILE",
-                   help="write frames, drops, latency and compute percentiles to FILE at exit")
+                   help="write frames, drops, latency and compute percentiles and the OSC destinations' "
+                        "books to FILE at exit")
+    p.add_argument("--log-file", type=Path, default=None, metavar="PATH",
+                   help="also log to PATH, each line with an ISO 8601 timestamp, rotated by size")
+    p.add_argument("--log-max-bytes", type=_positive_int, default=LOG_MAX_BYTES, metavar="BYTES",
+                   help=f"rotate --log-file at this size (default {LOG_MAX_BYTES})")
+    p.add_argument("--log-backups", type=_count, default=LOG_BACKUPS, metavar="N",
+                   help=f"rotated --log-file files kept, PATH.1 … PATH.N (default {LOG_BACKUPS}; 0: PATH is "
+                        "emptied instead)")
     p.add_argument("--view", nargs="?", const=DEFAULT_HTTP, default=None, metavar="HOST:PORT",
                    help=f"also serve the live browser view (default {DEFAULT_HTTP})")
     p.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
@@ -91,6 +109,26 @@ def _seconds(text: str) -> float:
         v = math.nan
     if not v > 0:
         raise argparse.ArgumentTypeError(f"expected a number of seconds > 0 (or inf), got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 0, got {text!r}")
     return v
 
 
@@ -221,12 +259,24 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
 
 
 def make_outputs(a):
-    from .osc import Destination, OscError, OscOutput
+    """The OSC output of ``--osc``: a hostname that does not resolve now is an error when it is the only
+    destination (or all are such), else a warning, and it is resolved again every 10 s."""
+    from .osc import RESOLVE_PERIOD_S, Destination, OscError, OscOutput
 
     try:
-        dests = [Destination.parse(s) for s in (a.osc or [DEFAULT_OSC])]
+        dests = [Destination.parse(s, resolve=False) for s in (a.osc or [DEFAULT_OSC])]
     except OscError as e:
         raise EngineError(str(e)) from e
+    late = [d for d in dests if not d.resolved]
+    if late and len(late) == len(dests):
+        try:
+            late[0].resolve()
+        except OscError as e:  # the resolver's own words
+            raise EngineError(f"{e}; expected a host that resolves (or another --osc destination "
+                              "beside it)") from e
+    for d in late:
+        LOG.warning(f"OSC destination {d} does not resolve now; trying again every {RESOLVE_PERIOD_S:g} s "
+                    "(the other destinations get every frame meanwhile)")
     return OscOutput(dests, profile=a.profile, coords=a.coords)
 
 
@@ -239,15 +289,93 @@ def make_viewer(a):
     v = ViewerServer(*parse_hostport(a.view, "--view"),
                      hint="no frames from the engine (file ended? input stopped?)")
     v.start()
-    print(f"syncviolin: view at {v.url}", file=sys.stderr)
+    LOG.info(f"view at {v.url}")
     warning = exposure_warning(v.host, v.port)
     if warning:
-        print(warning, file=sys.stderr)
+        LOG.warning(warning.removeprefix("syncviolin: ").removeprefix("warning: "))
     return v
 
 
+# ---------------------------------------------------------------- logging
+_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
+
+
+class PlainFormatter(logging.Formatter):
+    """stderr: ``syncviolin: [warning: |error: ]message``, one plain line (no time: a terminal does not need
+    it, journald adds its own). Under systemd with stderr on the journal (``JOURNAL_STREAM``), each line
+    starts with its sd-daemon priority (``<4>`` a warning, ``<3>`` an error), which journald reads."""
+
+    def __init__(self, journal: bool = False) -> None:
+        super().__init__()
+        self.journal = journal
+
+    def format(self, record: logging.LogRecord) -> str:
+        kind = {logging.WARNING: "warning: ", logging.ERROR: "error: ", logging.CRITICAL: "error: "}
+        line = f"syncviolin: {kind.get(record.levelno, '')}{record.getMessage()}"
+        return f"<{_PRIORITY.get(record.levelno, 6)}>{line}" if self.journal else line
+
+
+class IsoFormatter(logging.Formatter):
+    """--log-file: ``2026-12-20T13:05:01.123+00:00 WARNING message`` (local time with its UTC offset)."""
+
+    def __init__(self) -> None:
+        super().__init__("%(asctime)s %(levelname)s %(message)s")
+
+    def formatTime(self, record: logging.LogRecord, datefmt: str | None = None) -> str:
+        return datetime.fromtimestamp(record.created).astimezone().isoformat(timespec="milliseconds")
+
+
+def _stderr_on_journal() -> bool:
+    """Whether stderr is the journal's stream (systemd sets JOURNAL_STREAM to its ``device:inode``)."""
+    want = os.environ.get("JOURNAL_STREAM", "")
+    try:
+        st = os.fstat(sys.stderr.fileno())
+    except (OSError, ValueError, AttributeError):
+        return False
+    return want == f"{st.st_dev}:{st.st_ino}"
+
+
+@contextmanager
+def engine_logging(a):
+    """The log of run, replay and infer: plain lines on stderr, and with ``--log-file`` the same lines with
+    ISO 8601 timestamps in a file rotated at ``--log-max-bytes`` keeping ``--log-backups`` old ones
+    (EngineError if it cannot be opened). Everything is taken down again at the end."""
+    handlers: list[logging.Handler] = []
+    err = logging.StreamHandler(sys.stderr)
+    err.setFormatter(PlainFormatter(journal=_stderr_on_journal()))
+    path = getattr(a, "log_file", None)
+    file_handler = None
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            file_handler = logging.handlers.RotatingFileHandler(path, maxBytes=a.log_max_bytes,
+                                                                backupCount=a.log_backups, encoding="utf-8")
+        except OSError as e:
+            raise EngineError(f"--log-file {path}: cannot open it for writing ({e.strerror or e}); expected "
+                              "a file path in a writable directory") from e
+        file_handler.setFormatter(IsoFormatter())
+    old = (LOG.level, LOG.propagate, LOG_FILE.level, LOG_FILE.propagate)
+    LOG.setLevel(logging.INFO)
+    LOG_FILE.setLevel(logging.INFO)
+    LOG.propagate = LOG_FILE.propagate = False
+    handlers = [(LOG, err)] + ([(LOG, file_handler), (LOG_FILE, file_handler)] if file_handler else [])
+    for logger, h in handlers:
+        logger.addHandler(h)
+    try:
+        yield
+    finally:
+        for logger, h in handlers:
+            logger.removeHandler(h)
+        if file_handler is not None:
+            file_handler.close()
+        LOG.level, LOG.propagate, LOG_FILE.level, LOG_FILE.propagate = old
+
+
 class StatusLine:
-    """The one-line live status (a terminal: rewritten in place; else a line every 5 s) and /status."""
+    """The one-line live status (a terminal: rewritten in place; else a line every 5 s, logged), the
+    ``/syncviolin/status`` message and the viewer's status, once a second; a warning when an OSC
+    destination starts failing and a line when it receives again; into ``--log-file`` a status line every
+    :data:`LOG_FILE_STATUS_S` when stderr does not get them."""
 
     def __init__(self, quiet: bool, osc=None, source=None, viewer=None) -> None:
         self.quiet = quiet
@@ -256,35 +384,71 @@ class StatusLine:
         self.viewer = viewer
         self.tty = sys.stderr.isatty()
         self._last_line = 0.0
+        self._last_file_line = -math.inf
+        self.started = time.monotonic()
+        self._failing: set[str] = set()  # the destinations failing at the last call
+
+    def input_state(self) -> str:
+        """The source's state (``running``; a source may say ``waiting`` or ``lost``)."""
+        return str(getattr(self.source, "state", "running") or "running")
+
+    def _destinations(self, now: float) -> list[str]:
+        """Log the destinations that started failing or recovered; the failing ones' short text."""
+        if self.osc is None:
+            return []
+        shown = []
+        for link in self.osc.links:
+            if link.failing(now):
+                shown.append(f"{link.name} {link.kind} {now - (link.failing_since or now):.0f} s")
+                if link.name not in self._failing:
+                    self._failing.add(link.name)
+                    LOG.warning(f"OSC destination {link.name} fails: {link.last_error} (the other "
+                                "destinations still get every frame)")
+            elif link.name in self._failing:
+                self._failing.discard(link.name)
+                LOG.info(f"OSC destination {link.name} receives again ({link.error_count} datagrams not sent "
+                         "so far)")
+        return shown
 
     def __call__(self, engine) -> None:
         st = engine.stats
         p50, p99 = st.recent_latency.percentile(50), st.recent_latency.percentile(99)
         fps = engine.fps_now()
+        now = time.monotonic()
+        uptime, state = now - self.started, self.input_state()
         if self.osc is not None:
-            self.osc.send_status(fps, p50, p99, st.dropped)
+            self.osc.send_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=state,
+                                 bad_blocks=st.chunk_errors)
+        failing = self._destinations(now)
         if self.viewer is not None:
-            self.viewer.set_status(fps, p50, p99, st.dropped)
-        if self.quiet:
-            return
-        now = time.perf_counter()
-        if not self.tty and now - self._last_line < 5.0:
-            return
-        self._last_line = now
+            books = {}
+            if self.osc is not None:
+                books = {"osc_errors": sum(k.error_count for k in self.osc.links), "failing": len(failing),
+                         "destinations": " ".join(k.compact(now) for k in self.osc.links)}
+            self.viewer.set_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=state,
+                                   bad_blocks=st.chunk_errors, **books)
         cur = engine.current
-        state = "—"
+        state_text = "—"
         if cur is not None:
             s, pos = int(cur.codes[1]), int(cur.codes[3])
-            state = f"string {L.CLASSES['string'][s]:>4}  pos {L.CLASSES['position'][pos]:>4}"
+            state_text = f"string {L.CLASSES['string'][s]:>4}  pos {L.CLASSES['position'][pos]:>4}"
         problems = st.chunk_errors + st.sink_errors + st.source_overflows
-        osc_err = self.osc.stats.get("send_errors", 0) if self.osc is not None else 0
+        osc_err = self.osc.stats["send_errors"] if self.osc is not None else 0
         line = (f"frame {cur.index if cur else 0:>7}  {fps:5.1f} fps  "
                 f"latency p50 {p50:5.2f} p99 {p99:5.2f} ms  dropped {st.dropped}  "
-                f"problems {problems + osc_err}  {state}")
-        if self.tty:
+                f"problems {problems + osc_err}  {state_text}")
+        if failing:
+            line += "  OSC failing: " + ", ".join(failing)
+        if not self.quiet and not self.tty:
+            if now - self._last_line >= 5.0:
+                self._last_line = now
+                LOG.info(line)
+            return
+        if not self.quiet:
             print("\r" + line, end="", file=sys.stderr, flush=True)
-        else:
-            print(line, file=sys.stderr, flush=True)
+        if now - self._last_file_line >= LOG_FILE_STATUS_S:
+            self._last_file_line = now
+            LOG_FILE.info(line)
 
     def end(self) -> None:
         if not self.quiet and self.tty:
@@ -292,7 +456,7 @@ class StatusLine:
 
 
 def report(engine, a, source=None, osc=None) -> dict:
-    """The exit summary: printed unless --quiet, and written to --json-stats."""
+    """The exit summary: logged unless --quiet, and written to --json-stats."""
     st = engine.stats.to_json()
     if source is not None:
         for k in ("sanitized_samples", "clipped_samples", "overflows"):
@@ -302,7 +466,7 @@ def report(engine, a, source=None, osc=None) -> dict:
         if err:
             st["source_error"] = str(err)
     if osc is not None:
-        st["osc"] = dict(osc.stats)
+        st["osc"] = osc.stats
     path = getattr(a, "json_stats", None)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -310,12 +474,19 @@ def report(engine, a, source=None, osc=None) -> dict:
     if not getattr(a, "quiet", False):
         lat = st["latency_ms"]
         fmt = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
-        print(f"syncviolin: {st['frames']} frames, {st['dropped']} dropped, {st['caught_up']} caught up, "
-              f"latency p50 {fmt(lat['p50'])} "
-              f"p99 {fmt(lat['p99'])} max {fmt(lat['max'])} ms, problems: {st['chunk_errors']} chunk, "
-              f"{st['sink_errors']} sink, {st['source_overflows']} overflow", file=sys.stderr)
-        if st.get("source_error"):
-            print(f"syncviolin: the source stopped: {st['source_error']}", file=sys.stderr)
+        osc_text = f", {st['osc']['send_errors']} OSC" if osc is not None else ""
+        LOG.info(f"{st['frames']} frames, {st['dropped']} dropped, {st['caught_up']} caught up, "
+                 f"latency p50 {fmt(lat['p50'])} "
+                 f"p99 {fmt(lat['p99'])} max {fmt(lat['max'])} ms, problems: {st['chunk_errors']} chunk, "
+                 f"{st['sink_errors']} sink, {st['source_overflows']} overflow{osc_text}")
+    if osc is not None:
+        for d in st["osc"]["destinations"]:
+            if d["errors"]:
+                kinds = ", ".join(f"{n} {k}" for k, n in sorted(d["errors_by_kind"].items()))
+                LOG.warning(f"OSC destination {d['destination']}: {d['sent']} datagrams sent, "
+                            f"{d['errors']} not ({kinds}); last: {d['last_error']}")
+    if st.get("source_error"):
+        LOG.warning(f"the source stopped: {st['source_error']}")
     return st
 
 
@@ -411,7 +582,7 @@ def cmd_infer(a) -> int:
     path = rec.save(a.out, engine.fps)
     report(engine, a, source)
     if not a.quiet:
-        print(f"syncviolin: {len(rec.frames)} frames → {path}", file=sys.stderr)
+        LOG.info(f"{len(rec.frames)} frames → {path}")
     return 0
 
 
@@ -537,10 +708,21 @@ COMMANDS = {"run": cmd_run, "replay": cmd_replay, "infer": cmd_infer, "devices":
             "listen": cmd_listen, "view": cmd_view, "bench": cmd_bench}
 
 
+LOGGED = ("run", "replay", "infer")  # the commands whose messages go through LOG (engine_logging)
+
+
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
+    logged = a.cmd in LOGGED
     try:
-        return COMMANDS[a.cmd](a)
+        with engine_logging(a) if logged else nullcontext():
+            try:
+                return COMMANDS[a.cmd](a)
+            except EngineError as e:
+                if not logged:
+                    raise
+                LOG.error(str(e))
+                return 2
     except EngineError as e:
         print(f"syncviolin: error: {e}", file=sys.stderr)
         return 2

@@ -1,0 +1,173 @@
+"""Operating `syncviolin run`/`replay` unattended: OSC destinations that fail beside good ones, the status
+message's uptime, input state and error counters, --log-file (ISO timestamps, rotation), journald lines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from realtime import cli
+from realtime.osc import ADDR_JOINTS, ADDR_STATUS, decode_datagram
+
+SR = 24000
+ISO = r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}[+-]\d\d:\d\d"
+
+
+@pytest.fixture
+def tone(tmp_path):
+    t = np.arange(int(3.0 * 44100)) / 44100
+    path = tmp_path / "tone.wav"
+    sf.write(path, (0.3 * np.sin(2 * np.pi * 440.0 * t)).astype(np.float32), 44100, subtype="FLOAT")
+    return path
+
+
+class Raw:
+    """A UDP socket on a free port whose datagrams a thread decodes."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.messages: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.messages += decode_datagram(self.sock.recv(65536))
+            except TimeoutError:
+                continue
+
+    def args(self, address: str) -> list[tuple]:
+        return [m.args for m in self.messages if m.address == address]
+
+    def close(self) -> None:
+        time.sleep(0.3)
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def refused_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # bound and released: nobody listens
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _main(capsys, *argv):
+    rc = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def test_a_paced_replay_to_a_refusing_destination_beside_a_good_one(test_models, tone, tmp_path, capsys):
+    rx, gone = Raw(), refused_port()
+    stats, log = tmp_path / "s.json", tmp_path / "logs" / "engine.log"
+    rc, text = _main(capsys, "replay", tone, "--model", test_models[0], "--duration", "2.5",
+                     "--osc", f"127.0.0.1:{gone}", "--osc", f"127.0.0.1:{rx.port}",
+                     "--json-stats", stats, "--log-file", log)
+    rx.close()
+    assert rc == 0, text
+    st = json.loads(stats.read_text())
+    frames = [a[0] for a in rx.args(ADDR_JOINTS)]
+    assert frames == list(range(st["sent"])) and st["sent"] == 150  # every frame reached the good one
+    bad, good = st["osc"]["destinations"]
+    assert good["errors"] == 0 and good["destination"] == f"127.0.0.1:{rx.port}"
+    assert bad["errors_by_kind"].get("ECONNREFUSED", 0) > 0 and bad["failing"]
+    assert bad["sent"] + bad["errors"] == good["sent"]  # every datagram either left or was refused
+    assert re.fullmatch(r"\d{4}-.*[+-]\d\d:\d\d", bad["failing_since"]) and bad["failing_s"] >= 0
+    statuses = rx.args(ADDR_STATUS)
+    assert len(statuses) >= 2
+    uptimes = [s[4] for s in statuses]
+    assert uptimes == sorted(uptimes) and uptimes[0] > 0.5  # once a second, counting up
+    last = statuses[-1]
+    assert last[5] == "running" and last[6] == 0 and last[7] > 0 and last[8] == 1
+    entry_bad, entry_good = last[9].split(" ")
+    assert re.fullmatch(rf"127\.0\.0\.1:{gone}=\d+!ECONNREFUSED:\d+", entry_bad)
+    assert entry_good == f"127.0.0.1:{rx.port}=0"
+    # stderr: the warning when it started failing and the summary of its books; the log file the same
+    assert f"syncviolin: warning: OSC destination 127.0.0.1:{gone} fails: ECONNREFUSED" in text
+    assert re.search(rf"syncviolin: warning: OSC destination 127\.0\.0\.1:{gone}: \d+ datagrams sent, "
+                     r"\d+ not \(\d+ ECONNREFUSED\)", text)
+    lines = log.read_text().splitlines()
+    assert lines and all(re.match(rf"{ISO} (INFO|WARNING|ERROR) ", s) for s in lines), lines
+    assert any(f"WARNING OSC destination 127.0.0.1:{gone} fails" in s for s in lines)
+    assert any(" INFO 150 frames, 0 dropped" in s for s in lines)
+
+
+def test_a_hostname_that_does_not_resolve_is_a_warning_beside_another(test_models, tone, tmp_path, capsys):
+    rx = Raw()
+    stats = tmp_path / "s.json"
+    rc, text = _main(capsys, "replay", tone, "--fast", "--model", test_models[0], "--osc",
+                     "no-such-host.invalid:9000", "--osc", f"127.0.0.1:{rx.port}", "--json-stats", stats)
+    rx.close()
+    assert rc == 0, text
+    assert "syncviolin: warning: OSC destination no-such-host.invalid:9000 does not resolve now; trying " \
+           "again every 10 s" in text
+    st = json.loads(stats.read_text())
+    late, good = st["osc"]["destinations"]
+    assert late["sent"] == 0 and set(late["errors_by_kind"]) == {"unresolved"}
+    assert late["errors"] == good["sent"] and good["errors"] == 0
+    assert [a[0] for a in rx.args(ADDR_JOINTS)] == list(range(st["sent"]))
+    # alone it is still an error at start, saying what was expected
+    rc, text = _main(capsys, "replay", tone, "--fast", "--model", test_models[0], "--osc",
+                     "no-such-host.invalid:9000")
+    assert rc == 2 and "could not resolve" in text and "expected a host that resolves" in text
+
+
+def test_log_options_are_checked(test_models, tone, tmp_path, capsys):
+    rc, text = _main(capsys, "replay", tone, "--fast", "--model", test_models[0], "--log-file", tmp_path)
+    assert rc == 2 and f"syncviolin: error: --log-file {tmp_path}: cannot open it for writing" in text
+    assert "expected a file path in a writable directory" in text
+    for flag, value, says in (("--log-max-bytes", "0", "≥ 1"), ("--log-backups", "-1", "≥ 0"),
+                              ("--log-max-bytes", "ten", "≥ 1")):
+        with pytest.raises(SystemExit):
+            cli.main(["replay", str(tone), flag, value])
+        assert f"expected a whole number {says}, got '{value}'" in capsys.readouterr().err
+
+
+def test_the_log_file_rotates_at_its_size(tmp_path):
+    path = tmp_path / "x.log"
+    a = argparse.Namespace(log_file=path, log_max_bytes=2000, log_backups=2)
+    with cli.engine_logging(a):
+        for k in range(200):
+            cli.LOG.info(f"line {k:03d} " + "x" * 40)
+        cli.LOG_FILE.info("only in the file")
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["x.log", "x.log.1", "x.log.2"]  # two old ones kept
+    assert all(p.stat().st_size <= 2000 for p in tmp_path.iterdir())
+    last = path.read_text().splitlines()
+    assert re.fullmatch(rf"{ISO} INFO line 199 x{{40}}", last[-2])
+    assert last[-1].endswith(" INFO only in the file")
+    assert not cli.LOG.handlers and not cli.LOG_FILE.handlers  # taken down at the end
+
+
+def test_stderr_lines_for_a_terminal_and_for_journald(tmp_path, monkeypatch):
+    rec = logging.LogRecord("syncviolin", logging.WARNING, __file__, 1, "OSC destination x fails", None, None)
+    assert cli.PlainFormatter().format(rec) == "syncviolin: warning: OSC destination x fails"
+    assert cli.PlainFormatter(journal=True).format(rec) == "<4>syncviolin: warning: OSC destination x fails"
+    rec.levelno = logging.INFO
+    assert cli.PlainFormatter(journal=True).format(rec) == "<6>syncviolin: OSC destination x fails"
+    with open(tmp_path / "err", "w") as f:
+        monkeypatch.setattr("sys.stderr", f)
+        st = os.fstat(f.fileno())
+        monkeypatch.setenv("JOURNAL_STREAM", f"{st.st_dev}:{st.st_ino}")
+        assert cli._stderr_on_journal()
+        monkeypatch.setenv("JOURNAL_STREAM", f"{st.st_dev}:{st.st_ino + 1}")  # another stream: not ours
+        assert not cli._stderr_on_journal()
+        monkeypatch.delenv("JOURNAL_STREAM")
+        assert not cli._stderr_on_journal()
