@@ -8,9 +8,13 @@ import json
 import logging
 import os
 import re
+import shutil
 import socket
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +23,7 @@ import soundfile as sf
 from realtime import cli
 from realtime.osc import ADDR_JOINTS, ADDR_STATUS, decode_datagram
 
+REPO = Path(__file__).resolve().parents[1]
 SR = 24000
 ISO = r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}[+-]\d\d:\d\d"
 
@@ -171,3 +176,20 @@ def test_stderr_lines_for_a_terminal_and_for_journald(tmp_path, monkeypatch):
         assert not cli._stderr_on_journal()
         monkeypatch.delenv("JOURNAL_STREAM")
         assert not cli._stderr_on_journal()
+
+
+@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze is not installed")
+def test_the_systemd_unit_example_verifies(tmp_path):
+    """docs/syncviolin.service passes `systemd-analyze verify` (its ExecStart pointed at this checkout's
+    command, since /opt/syncviolin is where it is meant to be installed, not here)."""
+    unit = (REPO / "docs" / "syncviolin.service").read_text()
+    assert "Restart=on-failure" in unit and "SupplementaryGroups=audio" in unit
+    assert "NoNewPrivileges=yes" in unit and "ProtectSystem=strict" in unit
+    exe = Path(sys.executable).with_name("syncviolin")
+    if not exe.is_file():
+        pytest.skip(f"no {exe} to point ExecStart at")
+    here = unit.replace("/opt/syncviolin/.venv/bin/syncviolin", str(exe))
+    (tmp_path / "syncviolin.service").write_text(here)
+    proc = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "syncviolin.service")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr
