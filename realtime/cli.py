@@ -4,7 +4,8 @@ Commands: ``run`` (live input), ``replay FILE`` (a file paced at wall-clock
 time, or ``--fast``), ``infer FILE --out PRED.npz`` (the same engine,
 unpaced, frames to a file), ``devices``, ``bench``. Errors found before
 streaming (a bad file, device, model or OSC target) print one clear message
-and exit with status 2; problems while streaming are counted and reported.
+and exit with status 2; problems while streaming are counted and reported; an
+input that stops with an error (a device that disappears) exits with status 1.
 """
 
 from __future__ import annotations
@@ -537,8 +538,10 @@ def serve(a, source, *, max_lag_s: float | None, flush: bool) -> int:
             osc.close()
         if viewer is not None:
             viewer.close()
-    report(engine, a, source, osc)
-    return 0
+    st = report(engine, a, source, osc)
+    # the input ended by itself with an error (a device that disappeared): exit status 1, so that a
+    # supervisor (systemd's Restart=on-failure) starts the engine again
+    return 1 if st.get("source_error") else 0
 
 
 def cmd_replay(a) -> int:

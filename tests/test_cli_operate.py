@@ -193,3 +193,29 @@ def test_the_systemd_unit_example_verifies(tmp_path):
     proc = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "syncviolin.service")],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr
+
+
+class BrokenSource:
+    """A source that gives half a second of audio and then stops with an error, like a device unplugged."""
+
+    error: str | None = None
+
+    def chunks(self):
+        from realtime.sources import Chunk
+
+        for k in range(5):
+            yield Chunk(np.zeros(2400, np.float32), time.perf_counter(), (k + 1) * 0.1)
+        self.error = "input from device 3 'USB Audio' stopped: the device disappeared"
+
+    def close(self) -> None:
+        pass
+
+
+def test_an_input_that_stops_with_an_error_exits_with_status_1(test_models, capsys):
+    a = cli.build_parser().parse_args(["replay", "x.wav", "--model", str(test_models[0]), "--osc",
+                                       f"127.0.0.1:{refused_port()}", "--quiet"])
+    with cli.engine_logging(a):
+        rc = cli.serve(a, BrokenSource(), max_lag_s=None, flush=False)
+    assert rc == 1  # so that Restart=on-failure starts it again
+    assert "syncviolin: warning: the source stopped: input from device 3 'USB Audio' stopped" in \
+        capsys.readouterr().err
