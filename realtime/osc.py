@@ -540,7 +540,14 @@ class OscOutput:
     # ------------------------------------------------------------ the refresh thread
     def refresh(self) -> None:
         """Resolve every hostname destination again and reconnect those whose address changed or whose
-        connect failed (blocking DNS: called by the background thread, or by a test)."""
+        connect failed (blocking DNS, outside the lock: called by the background thread, or by a test)."""
+        found: dict[int, Destination | OscError] = {}
+        for link in self.links:
+            if link.dest.hostname:
+                try:
+                    found[id(link)] = link.dest.resolve()
+                except OscError as e:
+                    found[id(link)] = e
         with self._lock:
             if self._closed:
                 return
@@ -548,20 +555,16 @@ class OscOutput:
             for s in retired:  # replaced at least one refresh ago: no send uses them any more
                 s.close()
             for link in self.links:
-                dest = link.dest
-                if dest.hostname:
-                    try:
-                        new = dest.resolve()
-                    except OscError as e:
-                        link.resolve_failures += 1
-                        kept = f"; sending to its last address {dest.sockaddr[0]}" if dest.resolved else ""
-                        link.last_error = f"unresolved {e}{kept}"
-                        continue
-                    if new.sockaddr != dest.sockaddr or link.route is None:
-                        self._connect(link, new)
-                        continue
-                if link.route is not None and link.route[1] is not None:
-                    self._connect(link, link.dest)
+                dest, new = link.dest, found.get(id(link))
+                if isinstance(new, OscError):
+                    link.resolve_failures += 1
+                    kept = f"; sending to its last address {dest.sockaddr[0]}" if dest.resolved else ""
+                    link.last_error = f"unresolved {new}{kept}"
+                    continue
+                if new is not None and (new.sockaddr != dest.sockaddr or link.route is None):
+                    self._connect(link, new)
+                elif link.route is not None and link.route[1] is not None:
+                    self._connect(link, dest)
 
     def _refresh_loop(self) -> None:
         assert self.resolve_period_s is not None
