@@ -388,6 +388,13 @@ class StatusLine:
         self._last_file_line = -math.inf
         self.started = time.monotonic()
         self._failing: set[str] = set()  # the destinations failing at the last call
+        self._on_screen = False  # a terminal line rewritten in place is showing (a log line goes below it)
+
+    def _log(self, level: int, message: str) -> None:
+        if self._on_screen:
+            print(file=sys.stderr)
+            self._on_screen = False
+        LOG.log(level, message)
 
     def input_state(self) -> str:
         """The source's state (``running``; a source may say ``waiting`` or ``lost``)."""
@@ -403,12 +410,12 @@ class StatusLine:
                 shown.append(f"{link.name} {link.kind} {now - (link.failing_since or now):.0f} s")
                 if link.name not in self._failing:
                     self._failing.add(link.name)
-                    LOG.warning(f"OSC destination {link.name} fails: {link.last_error} (the other "
-                                "destinations still get every frame)")
+                    self._log(logging.WARNING, f"OSC destination {link.name} fails: {link.last_error} "
+                                               "(the other destinations still get every frame)")
             elif link.name in self._failing:
                 self._failing.discard(link.name)
-                LOG.info(f"OSC destination {link.name} receives again ({link.error_count} datagrams not sent "
-                         "so far)")
+                self._log(logging.INFO, f"OSC destination {link.name} receives again ({link.error_count} "
+                                        "datagrams not sent so far)")
         return shown
 
     def __call__(self, engine) -> None:
@@ -447,6 +454,7 @@ class StatusLine:
             return
         if not self.quiet:
             print("\r" + line, end="", file=sys.stderr, flush=True)
+            self._on_screen = True
         if now - self._last_file_line >= LOG_FILE_STATUS_S:
             self._last_file_line = now
             LOG_FILE.info(line)

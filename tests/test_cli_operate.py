@@ -219,3 +219,62 @@ def test_an_input_that_stops_with_an_error_exits_with_status_1(test_models, caps
     assert rc == 1  # so that Restart=on-failure starts it again
     assert "syncviolin: warning: the source stopped: input from device 3 'USB Audio' stopped" in \
         capsys.readouterr().err
+
+
+class FakeEngine:
+    def __init__(self) -> None:
+        from realtime.engine import EngineStats
+
+        self.stats = EngineStats()
+        self.stats.chunk_errors, self.stats.dropped = 2, 7
+        self.current = None
+
+    def fps_now(self) -> float:
+        return 59.5
+
+
+class TtyErr:
+    """A terminal on stderr, as far as the status line can tell."""
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def isatty(self) -> bool:
+        return True
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+
+def test_the_status_line_on_a_terminal_and_the_status_message(monkeypatch):
+    from realtime.osc import Destination, OscOutput
+
+    rx, gone = Raw(), refused_port()
+    err = TtyErr()
+    monkeypatch.setattr("sys.stderr", err)
+    source = argparse.Namespace(state="waiting")  # a source may say so (the input's supervision)
+    out = OscOutput([Destination.parse(f"127.0.0.1:{gone}"), Destination.parse(f"127.0.0.1:{rx.port}")],
+                    resolve_period_s=None)
+    a = argparse.Namespace(log_file=None)
+    try:
+        with cli.engine_logging(a):
+            status = cli.StatusLine(False, out, source)
+            engine = FakeEngine()
+            for _ in range(3):
+                status(engine)
+                time.sleep(0.05)  # the refusal of the first status comes back before the next
+            status.end()
+    finally:
+        out.close()
+        rx.close()
+    (*_, last) = rx.args(ADDR_STATUS)
+    assert last[3] == 7 and last[5] == "waiting" and last[6] == 2 and last[7] >= 1 and last[8] == 1
+    assert last[4] > 0.09  # uptime since the status line started
+    # the live line is rewritten in place; the warning goes on a line of its own below it
+    assert err.text.startswith("\rframe       0   59.5 fps")
+    assert f"\nsyncviolin: warning: OSC destination 127.0.0.1:{gone} fails: ECONNREFUSED" in err.text
+    assert f"OSC failing: 127.0.0.1:{gone} ECONNREFUSED 0 s" in err.text
