@@ -118,6 +118,8 @@ class EngineStats:
     chunk_errors: int = 0
     sink_errors: int = 0
     source_overflows: int = 0
+    input_restarts: int = 0  # new streams after the input was lost (Engine.restart)
+    input_gap_frames: int = 0  # frame numbers skipped over those losses
     last_error: str = ""  # the newest problem of any kind
     last_chunk_error: str = ""
     latency: Histogram = field(default_factory=Histogram)
@@ -130,6 +132,7 @@ class EngineStats:
                 "latency_ms": self.latency.summary(), "compute_ms": self.compute.summary(),
                 "sent": self.sent, "chunks": self.chunks, "chunk_errors": self.chunk_errors,
                 "sink_errors": self.sink_errors, "source_overflows": self.source_overflows,
+                "input_restarts": self.input_restarts, "input_gap_frames": self.input_gap_frames,
                 "last_error": self.last_error, "last_chunk_error": self.last_chunk_error,
                 "wall_s": round(time.perf_counter() - self.started, 3)}
 
@@ -195,11 +198,21 @@ class Engine:
 
     def reset(self) -> None:
         """A new stream: states, features, smoothing and frame numbering start again."""
+        self._reset_states()
+        self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
+        self._last_sent_slot = -1
+        self._last_media = None  # media time of the newest chunk with samples
+        self.stats = EngineStats()
+        self._next_status = time.perf_counter() + STATUS_PERIOD_S
+        self.current: Frame | None = None
+
+    def _reset_states(self) -> None:
+        """Everything a stream carries from frame to frame: the model's recurrent states, the features,
+        smoothing, onsets, held codes, the pitch tracker and the fingering decoder."""
         self.stepper.reset()
         self.features.reset()
         if self.smoother is not None:
             self.smoother.reset()
-        self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
         self.onsets.reset()
         self.held.reset()
         self.pitch.reset()
@@ -214,10 +227,19 @@ class Engine:
             self._prev_heads[j, : L.N_CLASSES[h]] = np.eye(L.N_CLASSES[h])[L.NONE[h]]
         self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
-        self._last_sent_slot = -1
-        self.stats = EngineStats()
-        self._next_status = time.perf_counter() + STATUS_PERIOD_S
-        self.current: Frame | None = None
+
+    def restart(self, gap_s: float = 0.0) -> None:
+        """The input came back with a new stream after a loss (``Chunk.new_stream``): the stream's states
+        start again (:meth:`_reset_states`), the counts and the frame numbering go on. The frame numbers
+        jump past the frames this stream still held back (the look-ahead) and the ``gap_s`` seconds of
+        media without input, so that they keep counting the time; the jump is counted in
+        ``stats.input_gap_frames``, not as dropped."""
+        nxt = self.frame_offset + self._frames_in  # past this stream's input frames, answered or not
+        jump = max(0, int(round(gap_s * self.fps)))
+        self._reset_states()
+        self.frame_offset = nxt + jump
+        self.stats.input_restarts += 1
+        self.stats.input_gap_frames += jump
 
     # ------------------------------------------------------------ loop
     def run(self, chunks: Iterable, *, flush: bool = False) -> EngineStats:
@@ -245,6 +267,11 @@ class Engine:
         st.source_overflows += int(getattr(chunk, "overflow", 0) or 0)
         try:
             samples = np.asarray(chunk.samples, dtype=np.float32)
+            if getattr(chunk, "new_stream", False):
+                start = float(chunk.media_time) - len(samples) / self.sr
+                self.restart(0.0 if self._last_media is None else start - self._last_media)
+            if len(samples):
+                self._last_media = float(chunk.media_time)
             stale = self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s
             if stale and not self._can_catch_up(t_took - chunk.t_handover):
                 self._skip(len(samples))
