@@ -361,3 +361,44 @@ def test_prepare_for_realtime_freezes_the_heap_and_keeps_collecting():
     finally:
         gc.unfreeze()
         sys.setswitchinterval(old)
+
+
+@dataclass
+class LiveChunk(Chunk):
+    new_stream: bool = False
+
+
+@pytest.mark.parametrize("k", [0, 2])
+def test_a_new_stream_after_a_loss_starts_the_states_again_and_the_numbers_go_on(test_models, k):
+    """Engine.restart (a chunk with ``new_stream``, as run --reconnect hands over when the device is
+    back): the frames of the new stream are those of a fresh engine over it (model states, features,
+    smoothing, pitch, decoder, onsets all start again), numbered on past the old stream and the gap."""
+    from realtime.smoothing import joint_filter
+
+    first, second = _audio(1.0, seed=0), _audio(1.0, seed=1)
+    gap_s = 1.0  # media time between the end of the first stream and the start of the second
+    start = len(first) / SR + gap_s
+
+    def stream(x, t0, new):
+        return [LiveChunk(x[i : i + 800], time.perf_counter(), t0 + (i + 800) / SR, new_stream=new and i == 0)
+                for i in range(0, len(x), 800)]
+
+    rec, fresh = Recorder(), Recorder()
+    eng = Engine(Stepper(test_models[k]), [rec], max_lag_s=None, smoother=joint_filter(60))
+    eng.run(stream(first, 0.0, False) + stream(second, start, True))
+    ref = Engine(Stepper(test_models[k]), [fresh], max_lag_s=None, smoother=joint_filter(60))
+    ref.run(stream(second, start, False))
+    n_first = len(first) // HOP - k  # frames answered of the first stream (the look-ahead's never are)
+    old, new = rec.frames[:n_first], rec.frames[n_first:]
+    assert [f.index for f in old] == list(range(n_first))
+    assert len(new) == len(fresh.frames) == len(second) // HOP - k > 40
+    jump = len(first) // HOP + round(gap_s * 60)  # past the first stream's input frames and the gap
+    assert [f.index for f in new] == [f.index + jump for f in fresh.frames]
+    for a, b in zip(new, fresh.frames, strict=True):
+        np.testing.assert_allclose(a.joints, b.joints, atol=1e-6)
+        assert np.array_equal(a.codes, b.codes) and a.onset == b.onset and a.pitch_hz == b.pitch_hz
+        assert a.time_s == pytest.approx(b.time_s)
+    assert all(np.isfinite(f.joints).all() for f in rec.frames)
+    st = eng.stats
+    assert st.input_restarts == 1 and st.input_gap_frames == round(gap_s * 60) and st.dropped == 0
+    assert st.frames == len(rec.frames) and st.chunks == len(first) // 800 + len(second) // 800
