@@ -17,6 +17,10 @@ package when PortAudio is missing.
 from __future__ import annotations
 
 import atexit
+import os
+import queue
+import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -52,6 +56,7 @@ class Chunk:
     #                    loops and dropped audio included; the resampler's delay taken off)
     overflow: int = 0  # source blocks lost to ring overflow since the previous chunk
     device_overflow: int = 0  # live only: input overflows PortAudio reported since the previous chunk
+    new_stream: bool = False  # the first chunk of a new stream after the input was lost (--reconnect)
 
 
 # ---- conversions ---------------------------------------------------------------------------------------
@@ -744,6 +749,7 @@ class LiveSource(_Source):
             raise SourceError(f"{what} ({e}); {DEVICES_HINT}") from e
         self.device_index = int(info["index"])
         self.device_name = str(info["name"])
+        self.hostapi = str(sd.query_hostapis(info["hostapi"])["name"])
         label = _device_label(info, sd)
         max_in = int(info["max_input_channels"])
         if max_in < 1:
@@ -852,6 +858,312 @@ class LiveSource(_Source):
         if self._stream is not None:
             _close_stream(self._stream, self._sd)
             self._stream = None
+
+
+RETRY_SECONDS = 1.0  # --reconnect: a lost device is tried again this often
+HEARTBEAT_SECONDS = 0.25  # … and the consumer gets an empty chunk this often meanwhile (its status flows)
+READY_SECONDS = 10.0  # a device worker that has not opened the device by then is given up
+
+
+@dataclass
+class InputChange:
+    """One change of a :class:`ReconnectingSource`'s state, for the log."""
+
+    state: str  # "lost", "waiting" or "running"
+    reason: str  # why (the device's error while lost or waiting; what was found when running again)
+
+
+class ReconnectingSource(_Source):
+    """Live input that survives its device going away: ``syncviolin run --reconnect``.
+
+    Every connection runs in a process of its own (:mod:`realtime.device_worker`: a PortAudio that
+    used a JACK server that has gone cannot be reinitialised in the same process). When the device
+    fails (the stream stops or stalls, the callback fails, the worker dies) the state becomes
+    ``"lost"`` with the reason, and every ``retry_seconds`` a new worker looks for the device by its
+    name and host API (indices change when devices come back; state ``"waiting"``). Once a new stream
+    delivers, the state is ``"running"`` again and the first chunk of the new stream has
+    ``new_stream`` set (the engine resets its states and lets the frame numbers jump by the gap).
+    While lost, :meth:`chunks` yields an empty chunk every :data:`HEARTBEAT_SECONDS`, so that the
+    engine's status keeps flowing; it waits on a queue meanwhile (no busy loop).
+
+    Args:
+        device: index or part of a name for the first connection, as for :class:`LiveSource`; the
+            retries ask for the name (and host API) that connection found.
+        channel, samplerate, blocksize, latency, stall_seconds: as for :class:`LiveSource`.
+        retry_seconds: the time between tries while lost.
+        on_change: called (on the consumer's thread) with each :class:`InputChange`.
+        command: the worker's command line before its JSON argument (tests substitute a fake).
+
+    Raises:
+        SourceError: the first connection failed (no such device, bad channel or rate…): the
+            device's own message, as :class:`LiveSource` gives it.
+
+    Attributes:
+        state: ``"running"``, ``"lost"`` or ``"waiting"``.
+        reason: while lost or waiting, why (the loss, then the latest try's words: "no input device
+            named … now"); after a return, the last of those.
+        last_loss: why the input was last lost ("" before that).
+        losses: times the input was lost; reconnects: times it came back.
+    """
+
+    def __init__(
+        self,
+        device: int | str | None = None,
+        channel: int | None = None,
+        samplerate: float | None = None,
+        blocksize: int = 0,
+        latency: str | float = "low",
+        *,
+        stall_seconds: float = STALL_SECONDS,
+        retry_seconds: float = RETRY_SECONDS,
+        on_change: Any = None,
+        command: list[str] | None = None,
+    ) -> None:
+        super().__init__()
+        if not retry_seconds > 0:
+            raise SourceError(f"expected a retry interval > 0 s, got {retry_seconds:g}")
+        self.channel = channel
+        self.stall_seconds = float(stall_seconds)
+        self.retry_seconds = float(retry_seconds)
+        self.on_change = on_change
+        self._command = command or [sys.executable, "-m", "realtime.device_worker"]
+        self._args: dict[str, Any] = {"channel": channel, "samplerate": samplerate, "blocksize": blocksize,
+                                      "latency": latency, "stall_seconds": stall_seconds}
+        self.state = "running"
+        self.reason = ""
+        self.last_loss = ""
+        self.losses = 0
+        self.reconnects = 0
+        self.ring_overflow_count = 0
+        self.device_overflows = 0
+        self._closing = False
+        self._queue: queue.Queue = queue.Queue()
+        self._proc: subprocess.Popen | None = None
+        self._media_offset = 0.0  # s added to a connection's media time (the wall-clock time since the first)
+        self._t_first: float | None = None
+        self._counts = (0, 0)  # this connection's sanitized, clipped samples so far
+        self._ready_info: dict | None = None
+        ready = self._connect(device, None)
+        if ready is None:
+            raise SourceError(self.reason)
+        self.device_name, self.hostapi = ready["name"], ready["hostapi"]
+        self.label, self._describe = ready["label"], ready["describe"]
+        self.samplerate = float(ready["samplerate"])
+        self.t_start = self._t_first
+
+    def describe(self) -> str:
+        """One line for the engine's banner."""
+        return f"{self._describe}, reconnecting by name every {self.retry_seconds:g} s"
+
+    # ---- one connection: a worker process and a thread reading its messages
+    def _spawn(self, device: int | str | None, hostapi: str | None, wait: bool) -> None:
+        """Start a worker for ``device`` (``wait``: it keeps looking until the device is there); its
+        messages arrive in a new ``_queue``."""
+        import json
+
+        self._queue = q = queue.Queue()
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        arg = {"device": device, "hostapi": hostapi, **self._args}
+        if wait:
+            arg["retry_seconds"] = self.retry_seconds
+        try:
+            proc = subprocess.Popen([*self._command, json.dumps(arg)], stdout=subprocess.PIPE,
+                                    stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+        except OSError as e:
+            q.put((b"E", f"cannot start the device worker {self._command[0]} ({e})".encode()))
+            return
+        self._proc = proc
+        threading.Thread(target=self._read, args=(proc, q), name="syncviolin-input", daemon=True).start()
+
+    def _ready(self, payload: bytes) -> dict:
+        """A worker's ready message: the device it opened; this connection's media time starts now."""
+        import json
+
+        ready = json.loads(payload)
+        now = time.perf_counter()
+        if self._t_first is None:
+            self._t_first = now
+        self._media_offset = now - self._t_first
+        self._counts = (0, 0)
+        return ready
+
+    def _connect(self, device: int | str | None, hostapi: str | None) -> dict | None:
+        """The first connection: its ready message, or None (``reason`` says why)."""
+        self._spawn(device, hostapi, wait=False)
+        t_end = time.monotonic() + READY_SECONDS
+        while not self._closing:
+            try:
+                kind, payload = self._queue.get(timeout=max(0.0, t_end - time.monotonic()))
+            except queue.Empty:
+                self.reason = f"the device did not open within {READY_SECONDS:g} s"
+                break
+            if kind == b"R":
+                return self._ready(payload)
+            self.reason = payload.decode(errors="replace") if kind == b"E" else "the device worker ended"
+            break
+        self._end(self._proc)
+        return None
+
+    @staticmethod
+    def _read(proc: subprocess.Popen, q: queue.Queue) -> None:
+        """Reader thread: the worker's messages into ``q``; (b"", b"") at the end of its output."""
+        from realtime.device_worker import HEADER
+
+        out = proc.stdout
+        assert out is not None
+        try:
+            while True:
+                head = out.read(HEADER.size)
+                if len(head) < HEADER.size:
+                    break
+                kind, n = HEADER.unpack(head)
+                payload = out.read(n)
+                if len(payload) < n:
+                    break
+                q.put((kind, payload))
+        except (OSError, ValueError):
+            pass
+        q.put((b"", b""))
+
+    def _end(self, proc: subprocess.Popen | None) -> None:
+        """Stop a worker (it may hang in a dead server: killed after a moment)."""
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if proc.stdout is not None:
+            proc.stdout.close()
+        if self._proc is proc:
+            self._proc = None
+
+    def _chunk(self, payload: bytes) -> Chunk:
+        from realtime.device_worker import CHUNK_HEAD
+
+        t, media, overflow, dev_overflow, sanitized, clipped = CHUNK_HEAD.unpack_from(payload)
+        self.sanitized_samples += sanitized - self._counts[0]
+        self.clipped_samples += clipped - self._counts[1]
+        self._counts = (sanitized, clipped)
+        samples = np.frombuffer(payload, np.float32, offset=CHUNK_HEAD.size).copy()
+        self.ring_overflow_count += overflow
+        self.device_overflows += dev_overflow
+        return Chunk(samples, t, media + self._media_offset, overflow, dev_overflow)
+
+    @property
+    def ring_overflows(self) -> int:
+        """Source blocks lost so far because a worker's ring was full (all connections)."""
+        return self.ring_overflow_count
+
+    def _change(self, state: str, reason: str) -> None:
+        self.state = state
+        if self.on_change is not None:
+            self.on_change(InputChange(state, reason))
+
+    # ---- the consumer side
+    def _heartbeat(self) -> Chunk:
+        """An empty chunk: the consumer's loop (and its status) goes on while the input is lost."""
+        return Chunk(np.zeros(0, np.float32), time.perf_counter(), self._last_media())
+
+    def _stream(self, new_stream: bool) -> Iterator[Chunk]:
+        """The current connection's chunks until it fails (``reason`` set) or :meth:`close`."""
+        last = time.perf_counter()
+        limit = self.stall_seconds + 1.0  # the worker reports a stall after stall_seconds; this is a dead one
+        while not self._closing:
+            try:
+                kind, payload = self._queue.get(timeout=HEARTBEAT_SECONDS)
+            except queue.Empty:
+                if time.perf_counter() - last > limit:
+                    self.reason = f"no audio from device {self.label} for {limit:g} s (its worker hangs?)"
+                    return
+                continue
+            if kind == b"C":
+                last = time.perf_counter()
+                c = self._chunk(payload)
+                c.new_stream, new_stream = new_stream, False
+                yield c
+                continue
+            self.reason = (payload.decode(errors="replace") if kind == b"E"
+                           else f"the device worker for {self.label} ended")
+            return
+
+    def _wait(self) -> Iterator[Chunk]:
+        """While lost: heartbeats, a waiting worker after ``retry_seconds`` (another one after as long
+        whenever one ends), until one opens the device (``_ready_info`` set) or :meth:`close`."""
+        self._ready_info = None
+        next_spawn = time.monotonic() + self.retry_seconds
+        while not self._closing:
+            if self._proc is None:
+                if time.monotonic() < next_spawn:
+                    time.sleep(min(HEARTBEAT_SECONDS, max(0.0, next_spawn - time.monotonic())))
+                    yield self._heartbeat()
+                    continue
+                if self.state != "waiting":
+                    self._change("waiting", self.reason)
+                self._spawn(self.device_name, self.hostapi, wait=True)
+            try:
+                kind, payload = self._queue.get(timeout=HEARTBEAT_SECONDS)
+            except queue.Empty:
+                yield self._heartbeat()
+                continue
+            if kind == b"R":
+                self._ready_info = self._ready(payload)
+                return
+            if kind == b"W":  # not there yet: the worker's own words
+                self.reason = payload.decode(errors="replace")
+                continue
+            if kind == b"E":
+                self.reason = payload.decode(errors="replace")
+            self._end(self._proc)  # it ended (E, or its output closed): another one after retry_seconds
+            next_spawn = time.monotonic() + self.retry_seconds
+
+    def chunks(self) -> Iterator[Chunk]:
+        """Chunks at the model rate until :meth:`close`, across losses of the device (see the class)."""
+        new_stream = False
+        while not self._closing:
+            yield from self._stream(new_stream)
+            self._end(self._proc)
+            if self._closing:
+                break
+            self.losses += 1
+            self.last_loss = self.reason
+            self._change("lost", self.reason)
+            yield from self._wait()
+            if self._ready_info is None:
+                break
+            self.reconnects += 1
+            self.label = self._ready_info["label"]
+            self._change("running", f"device {self.label} is back (a new stream)")
+            new_stream = True
+
+    def _last_media(self) -> float:
+        return time.perf_counter() - (self._t_first or time.perf_counter())
+
+    def close(self) -> None:
+        """Stop the worker and the consumer; safe from any thread, and more than once."""
+        self._closing = True
+        self._end(self._proc)
+
+
+def _find_input(device: int | str | None, hostapi: str | None = None) -> int | str | None:
+    """The index of the input device named exactly ``device`` (of host API ``hostapi`` when given); an
+    index, None or a name that no device has exactly are returned as they are (LiveSource matches a part
+    of a name, and says what it found)."""
+    if not isinstance(device, str) or device.strip().isdigit():
+        return device
+    sd = _sounddevice()
+    for d in sd.query_devices():
+        api = str(sd.query_hostapis(d["hostapi"])["name"])
+        if d["name"] == device and d["max_input_channels"] > 0 and hostapi in (None, api):
+            return int(d["index"])
+    if hostapi is not None:
+        raise SourceError(f"no input device named {device!r} of {hostapi} now; {DEVICES_HINT}")
+    return device
 
 
 # ---- device list ---------------------------------------------------------------------------------------
