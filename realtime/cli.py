@@ -153,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--channel", type=int, default=None, help="input channel, 0-based (default: mix all)")
     p.add_argument("--samplerate", type=float, default=None, help="device rate (default: the device's)")
     p.add_argument("--blocksize", type=int, default=0, help="device block size (0: PortAudio chooses)")
+    p.add_argument("--reconnect", action=argparse.BooleanOptionalAction, default=True,
+                   help="when the input device fails or disappears, keep the engine running, report the "
+                        "input as lost/waiting in /syncviolin/status and try the device again by name every "
+                        "second, resuming with a new stream (default); --no-reconnect: the run ends with the "
+                        "error, exit status 1")
     p = sub.add_parser("replay", help="replay a file at wall-clock pace (or --fast)")
     p.add_argument("file", type=Path)
     _add_model(p)
@@ -400,6 +405,17 @@ class StatusLine:
         """The source's state (``running``; a source may say ``waiting`` or ``lost``)."""
         return str(getattr(self.source, "state", "running") or "running")
 
+    def input_changed(self, change) -> None:
+        """A :class:`realtime.sources.InputChange` of ``run --reconnect``: one log line (a warning when the
+        input is lost)."""
+        if change.state == "lost":
+            self._log(logging.WARNING, f"input lost: {change.reason}; trying again by name every "
+                                       f"{getattr(self.source, 'retry_seconds', 1.0):g} s")
+        elif change.state == "waiting":
+            self._log(logging.INFO, "input waiting: looking for the device again")
+        else:
+            self._log(logging.INFO, f"input running again: {change.reason}")
+
     def _destinations(self, now: float) -> list[str]:
         """Log the destinations that started failing or recovered; the failing ones' short text."""
         if self.osc is None:
@@ -445,6 +461,8 @@ class StatusLine:
         line = (f"frame {cur.index if cur else 0:>7}  {fps:5.1f} fps  "
                 f"latency p50 {p50:5.2f} p99 {p99:5.2f} ms  dropped {st.dropped}  "
                 f"problems {problems + osc_err}  {state_text}")
+        if state != "running":
+            line += f"  input {state}: {getattr(self.source, 'reason', '')}"
         if failing:
             line += "  OSC failing: " + ", ".join(failing)
         if not self.quiet and not self.tty:
@@ -474,6 +492,10 @@ def report(engine, a, source=None, osc=None) -> dict:
         err = getattr(source, "error", None)
         if err:
             st["source_error"] = str(err)
+        if hasattr(source, "losses"):  # run --reconnect
+            st["input"] = {"state": source.state, "losses": int(source.losses),
+                           "reconnects": int(source.reconnects), "last_loss": source.last_loss,
+                           "reason": source.reason}
     if osc is not None:
         st["osc"] = osc.stats
     path = getattr(a, "json_stats", None)
@@ -496,6 +518,9 @@ def report(engine, a, source=None, osc=None) -> dict:
                             f"{d['errors']} not ({kinds}); last: {d['last_error']}")
     if st.get("source_error"):
         LOG.warning(f"the source stopped: {st['source_error']}")
+    if st.get("input", {}).get("losses") and not getattr(a, "quiet", False):
+        i = st["input"]
+        LOG.info(f"input lost {i['losses']} time(s), back {i['reconnects']} time(s), {i['state']} at the end")
     return st
 
 
@@ -535,6 +560,8 @@ def serve(a, source, *, max_lag_s: float | None, flush: bool) -> int:
         osc = make_outputs(a)
         viewer = make_viewer(a)
         status = StatusLine(a.quiet, osc, source, viewer)
+        if hasattr(source, "on_change"):  # run --reconnect: the input's changes are logged
+            source.on_change = status.input_changed
         sinks = [OscSink(osc)] + ([viewer.sink] if viewer else [])
         engine = make_engine(a, sinks, max_lag_s=max_lag_s, on_status=status)
         if a.stop_after is not None and not a.stop_after > 0:
@@ -564,13 +591,18 @@ def cmd_replay(a) -> int:
 
 
 def cmd_run(a) -> int:
-    from .sources import LiveSource, SourceError
+    from .sources import LiveSource, ReconnectingSource, SourceError
 
     device = a.device
     if isinstance(device, str) and device.isdigit():
         device = int(device)
     try:
-        source = LiveSource(device=device, channel=a.channel, samplerate=a.samplerate, blocksize=a.blocksize)
+        if a.reconnect:
+            source = ReconnectingSource(device=device, channel=a.channel, samplerate=a.samplerate,
+                                        blocksize=a.blocksize)
+        else:
+            source = LiveSource(device=device, channel=a.channel, samplerate=a.samplerate,
+                                blocksize=a.blocksize)
     except SourceError as e:
         raise EngineError(str(e)) from e
     return serve(a, source, max_lag_s=a.max_lag, flush=False)
