@@ -212,6 +212,97 @@ def test_server_vanishes(tmp_path):
             leftover.unlink(missing_ok=True)
 
 
+def _restart_jack(server: Jack, tmp_path: Path) -> Jack:
+    """Start a server of the same name again (the clients find it by ``JACK_DEFAULT_SERVER``)."""
+    for leftover in Path("/dev/shm").glob(f"jack_sem.*_{server.name}_*"):  # the dead clients' semaphores
+        leftover.unlink(missing_ok=True)
+    log = open(tmp_path / f"{server.name}.log", "a")
+    proc = subprocess.Popen(
+        [_tool("jackd"), "-n", server.name, "--no-realtime", "-d", "dummy", "-r", str(RATE),
+         "-p", str(PERIOD)],
+        env=server.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )
+    _wait_port(server.env, "system:capture_1", timeout=20.0)
+    return Jack(server.name, server.env, proc, log)
+
+
+def test_run_reconnects_when_the_server_comes_back(test_models, tmp_path):
+    """`syncviolin run` (reconnecting, the default) outlives its JACK server going away twice.
+
+    The server is stopped and started again twice within one run. Before, during and after each
+    loss the OSC stream is read: frames before; while the server is away /syncviolin/status says
+    ``lost`` then ``waiting`` (and no frames come); after each return ``running`` again and frames
+    whose numbers continue above the ones before, with finite joints. ``--json-stats`` counts the
+    losses and the reconnects.
+    """
+    server = _start_jack(tmp_path)
+    server.env["JACK_NO_START_SERVER"] = "1"
+    stats = tmp_path / "s.json"
+    child = subprocess.Popen(
+        [sys.executable, __file__, "reconnect", str(test_models[0]), str(stats)], env=server.env, cwd=REPO,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    marks: dict[str, float] = {}
+    try:
+        line = child.stdout.readline()
+        assert line.strip() == "streaming", line + child.stderr.read()
+        for k in (1, 2):
+            time.sleep(2.0)
+            _stop_jack(server)
+            marks[f"stop{k}"] = time.monotonic()
+            time.sleep(3.0)
+            server = _restart_jack(server, tmp_path)
+            marks[f"start{k}"] = time.monotonic()
+        time.sleep(4.0)
+        marks["end"] = time.monotonic()
+        child.send_signal(signal.SIGINT)
+        out, err = child.communicate(timeout=20)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        _stop_jack(server)
+        for leftover in Path("/dev/shm").glob(f"jack_sem.*_{server.name}_*"):
+            leftover.unlink(missing_ok=True)
+    assert child.returncode == 0, f"{out}\n{err}"
+    r = json.loads(out.strip().splitlines()[-1])
+    assert r["rc"] == 0, err
+    frames = [(t, f) for t, f, _ in r["frames"]]
+    assert all(ok for _, _, ok in r["frames"]), "joints that are not finite"
+    states = r["states"]  # (t, input state) of every /syncviolin/status
+
+    def frames_in(t0: float, t1: float) -> list[int]:
+        return [f for t, f in frames if t0 <= t < t1]
+
+    def states_in(t0: float, t1: float) -> set[str]:
+        return {s for t, s in states if t0 <= t < t1}
+
+    before = frames_in(0.0, marks["stop1"])
+    assert len(before) > 60, len(before)  # about 2 s at 60 fps
+    spans = [(marks["stop1"], marks["start1"], marks["stop2"]),
+             (marks["stop2"], marks["start2"], marks["end"])]
+    last = max(before)
+    for stop, start, nxt in spans:
+        # the server is away: a loss is noticed within the stall time, then no frames and lost/waiting
+        away = states_in(stop + 2.5, start)
+        assert away and away <= {"lost", "waiting"}, states_in(stop, start)
+        assert "lost" in states_in(stop, start) and "waiting" in states_in(stop, start + 3.0)
+        assert not frames_in(stop + 2.5, start)
+        # back: running again within 3 s, frames numbered above the ones before
+        after = frames_in(start, nxt)
+        assert len(after) > 30, (len(after), states_in(start, nxt))
+        assert "running" in states_in(start, nxt)
+        assert min(after) > last, (min(after), last)
+        assert after == sorted(after)
+        last = max(after)
+    st = json.loads(stats.read_text())
+    assert st["input"]["losses"] == 2 and st["input"]["reconnects"] == 2, st["input"]
+    assert st["input"]["state"] == "running" and "'system'" in st["input"]["last_loss"], st["input"]
+    assert st["input_restarts"] == 2
+    assert st["chunk_errors"] == 0 and st["sink_errors"] == 0 and not st.get("source_error")
+    assert "input lost:" in err and "input running again:" in err, err
+
+
 # ---- the live parts, run as a subprocess ---------------------------------------------------------------
 
 
@@ -384,6 +475,46 @@ def _vanish() -> dict:
     return {"error": src.error, "ended_after": ended, "closed_after": time.perf_counter() - t_close}
 
 
+def _reconnect_run(model: str, stats: str) -> dict:
+    """`syncviolin run --device system` (reconnecting) to local OSC until SIGINT; what arrived, with
+    ``time.monotonic()`` (the parent's clock too): (t, frame, joints finite) and (t, input state)."""
+    import socket
+    import threading
+
+    from realtime import cli
+    from realtime.osc import ADDR_JOINTS, ADDR_STATUS, decode_datagram
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.2)
+    frames: list = []
+    states: list = []
+    done = threading.Event()
+
+    def receive():
+        while not done.is_set():
+            try:
+                data = rx.recv(65536)
+            except TimeoutError:
+                continue
+            t = time.monotonic()
+            for m in decode_datagram(data):
+                if m.address == ADDR_JOINTS:
+                    if not frames:
+                        print("streaming", flush=True)
+                    frames.append((t, int(m.args[0]), bool(np.all(np.isfinite(m.args[2:])))))
+                elif m.address == ADDR_STATUS:
+                    states.append((t, str(m.args[5])))
+
+    th = threading.Thread(target=receive, daemon=True)
+    th.start()
+    rc = cli.main(["run", "--device", "system", "--channel", "0", "--model", model, "--quiet",
+                   "--stop-after", "60", "--osc", f"127.0.0.1:{rx.getsockname()[1]}", "--json-stats", stats])
+    done.set()
+    th.join(1.0)
+    return {"rc": rc, "frames": frames, "states": states}
+
+
 if __name__ == "__main__":
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)
     mode, *rest = sys.argv[1:]
@@ -397,6 +528,8 @@ if __name__ == "__main__":
         result = _vanish()
     elif mode == "engine":
         result = _engine_run(*rest)
+    elif mode == "reconnect":
+        result = _reconnect_run(*rest)
     else:
         raise SystemExit(f"unknown mode {mode!r}")
     print(json.dumps(result), flush=True)
