@@ -1081,6 +1081,7 @@ class ReconnectingSource(_Source):
                 if time.perf_counter() - last > limit:
                     self.reason = f"no audio from device {self.label} for {limit:g} s (its worker hangs?)"
                     return
+                yield self._heartbeat()  # a stall the worker has not reported yet: the status still flows
                 continue
             if kind == b"C":
                 last = time.perf_counter()
@@ -1093,23 +1094,28 @@ class ReconnectingSource(_Source):
             return
 
     def _wait(self) -> Iterator[Chunk]:
-        """While lost: heartbeats, a waiting worker after ``retry_seconds`` (another one after as long
-        whenever one ends), until one opens the device (``_ready_info`` set) or :meth:`close`."""
+        """While lost: a heartbeat every :data:`HEARTBEAT_SECONDS`, a waiting worker after ``retry_seconds``
+        (another one as long after whenever one ends), until one opens the device (``_ready_info`` set)
+        or :meth:`close`. Every wait blocks (a sleep or the queue), none spins."""
         self._ready_info = None
-        next_spawn = time.monotonic() + self.retry_seconds
+        now = time.monotonic()
+        next_spawn, next_beat = now + self.retry_seconds, now + HEARTBEAT_SECONDS
         while not self._closing:
+            now = time.monotonic()
+            if now >= next_beat:
+                next_beat = now + HEARTBEAT_SECONDS
+                yield self._heartbeat()
+                continue
             if self._proc is None:
-                if time.monotonic() < next_spawn:
-                    time.sleep(min(HEARTBEAT_SECONDS, max(0.0, next_spawn - time.monotonic())))
-                    yield self._heartbeat()
+                if now < next_spawn:
+                    time.sleep(min(next_spawn, next_beat) - now)
                     continue
                 if self.state != "waiting":
                     self._change("waiting", self.reason)
                 self._spawn(self.device_name, self.hostapi, wait=True)
             try:
-                kind, payload = self._queue.get(timeout=HEARTBEAT_SECONDS)
+                kind, payload = self._queue.get(timeout=max(0.0, next_beat - time.monotonic()))
             except queue.Empty:
-                yield self._heartbeat()
                 continue
             if kind == b"R":
                 self._ready_info = self._ready(payload)
