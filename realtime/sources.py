@@ -1129,7 +1129,10 @@ class ReconnectingSource(_Source):
             next_spawn = time.monotonic() + self.retry_seconds
 
     def chunks(self) -> Iterator[Chunk]:
-        """Chunks at the model rate until :meth:`close`, across losses of the device (see the class)."""
+        """Chunks at the model rate until :meth:`close`, across losses of the device (see the class). The
+        audio that came before the first call (the engine was loading) is dropped, as LiveSource only
+        starts its stream then (counted in ``dropped_samples``)."""
+        self._drop_early()
         new_stream = False
         while not self._closing:
             yield from self._stream(new_stream)
@@ -1146,6 +1149,21 @@ class ReconnectingSource(_Source):
             self.label = self._ready_info["label"]
             self._change("running", f"device {self.label} is back (a new stream)")
             new_stream = True
+
+    def _drop_early(self) -> None:
+        kept = []
+        while True:
+            try:
+                kind, payload = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if kind == b"C":
+                n = self._chunk(payload).samples.shape[0]  # model-rate samples; counted in source frames
+                self.dropped_samples += int(round(n * self.samplerate / SAMPLE_RATE))
+            else:
+                kept.append((kind, payload))
+        for m in kept:
+            self._queue.put(m)
 
     def _last_media(self) -> float:
         return time.perf_counter() - (self._t_first or time.perf_counter())

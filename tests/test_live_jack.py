@@ -303,6 +303,36 @@ def test_run_reconnects_when_the_server_comes_back(test_models, tmp_path):
     assert "input lost:" in err and "input running again:" in err, err
 
 
+def test_run_no_reconnect_ends_when_the_server_goes(test_models, tmp_path):
+    """`syncviolin run --no-reconnect`: the server going away ends the run with the error, status 1."""
+    server = _start_jack(tmp_path)
+    stats = tmp_path / "s.json"
+    child = subprocess.Popen(
+        [sys.executable, __file__, "reconnect", str(test_models[0]), str(stats), "--no-reconnect"],
+        env=server.env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        line = child.stdout.readline()
+        assert line.strip() == "streaming", line + child.stderr.read()
+        time.sleep(1.0)
+        _stop_jack(server)
+        t_stop = time.monotonic()
+        out, err = child.communicate(timeout=20)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        _stop_jack(server)
+        for leftover in Path("/dev/shm").glob(f"jack_sem.*_{server.name}_*"):
+            leftover.unlink(missing_ok=True)
+    r = json.loads(out.strip().splitlines()[-1])
+    assert r["rc"] == 1, err
+    st = json.loads(stats.read_text())
+    assert "'system'" in st["source_error"] and "input" not in st, st
+    assert {s for _, s in r["states"]} == {"running"}
+    assert max(t for t, _, _ in r["frames"]) < t_stop + 3.0
+
+
 # ---- the live parts, run as a subprocess ---------------------------------------------------------------
 
 
@@ -475,7 +505,7 @@ def _vanish() -> dict:
     return {"error": src.error, "ended_after": ended, "closed_after": time.perf_counter() - t_close}
 
 
-def _reconnect_run(model: str, stats: str) -> dict:
+def _reconnect_run(model: str, stats: str, *extra: str) -> dict:
     """`syncviolin run --device system` (reconnecting) to local OSC until SIGINT; what arrived, with
     ``time.monotonic()`` (the parent's clock too): (t, frame, joints finite) and (t, input state)."""
     import socket
@@ -509,7 +539,8 @@ def _reconnect_run(model: str, stats: str) -> dict:
     th = threading.Thread(target=receive, daemon=True)
     th.start()
     rc = cli.main(["run", "--device", "system", "--channel", "0", "--model", model, "--quiet",
-                   "--stop-after", "60", "--osc", f"127.0.0.1:{rx.getsockname()[1]}", "--json-stats", stats])
+                   "--stop-after", "60", "--osc", f"127.0.0.1:{rx.getsockname()[1]}", "--json-stats", stats,
+                   *extra])
     done.set()
     th.join(1.0)
     return {"rc": rc, "frames": frames, "states": states}

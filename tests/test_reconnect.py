@@ -61,8 +61,13 @@ def test_lost_waiting_running_by_name_with_a_new_stream(tmp_path):
     assert src.reason == "fake: no input device named 'Fake Card 2' now"  # the latest try's words
 
     audio = [(t, c) for t, c in got if len(c.samples)]
-    assert [c.new_stream for _, c in audio] == [False] * 10 + [True] + [False] * (len(audio) - 11)
-    before, after = audio[9], audio[10]
+    marked = [i for i, (_, c) in enumerate(audio) if c.new_stream]
+    assert len(marked) == 1 and marked[0] >= 1, marked  # only the first chunk of the new stream
+    first = audio[: marked[0]]
+    assert all(c.media_time <= 10 * CHUNK / 24000 + 1e-6 for _, c in first)
+    # the fake's 10 chunks of the first stream: those queued before chunks() was called are dropped
+    assert sum(len(c.samples) for _, c in first) + src.dropped_samples == 10 * CHUNK
+    before, after = audio[marked[0] - 1], audio[marked[0]]
     assert after[1].media_time > before[1].media_time + 2 * RETRY  # media time counts the gap
     gap = after[0] - before[0]
     assert gap >= 2 * RETRY  # lost, a retry after RETRY, that worker dies, another after RETRY more
