@@ -4,8 +4,11 @@ Commands: ``run`` (live input), ``replay FILE`` (a file paced at wall-clock
 time, or ``--fast``), ``infer FILE --out PRED.npz`` (the same engine,
 unpaced, frames to a file), ``devices``, ``bench``. Errors found before
 streaming (a bad file, device, model or OSC target) print one clear message
-and exit with status 2; problems while streaming are counted and reported; an
-input that stops with an error (a device that disappears) exits with status 1.
+and exit with status 2; problems while streaming are counted and reported. An
+input device that fails or disappears is waited for and reconnected by ``run``
+(``--reconnect``, the default: :class:`realtime.sources.ReconnectingSource`);
+with ``--no-reconnect`` (and in ``replay``, a file that fails) the input stops
+with the error and the command exits with status 1.
 """
 
 from __future__ import annotations
