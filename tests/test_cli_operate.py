@@ -278,3 +278,27 @@ def test_the_status_line_on_a_terminal_and_the_status_message(monkeypatch):
     assert err.text.startswith("\rframe       0   59.5 fps")
     assert f"\nsyncviolin: warning: OSC destination 127.0.0.1:{gone} fails: ECONNREFUSED" in err.text
     assert f"OSC failing: 127.0.0.1:{gone} ECONNREFUSED 0 s" in err.text
+
+
+def test_the_input_lost_and_back_in_the_status_line_and_the_log(monkeypatch):
+    """run --reconnect: the state and its reason in the live line; a warning when the input is lost and a
+    line when it runs again (below the live line)."""
+    from realtime.sources import InputChange
+
+    err = TtyErr()
+    monkeypatch.setattr("sys.stderr", err)
+    why = "input stream of device 0 'system' (JACK Audio Connection Kit) stopped"
+    source = argparse.Namespace(state="lost", reason=why, retry_seconds=1.0)
+    with cli.engine_logging(argparse.Namespace(log_file=None)):
+        status = cli.StatusLine(False, None, source)
+        status(FakeEngine())
+        status.input_changed(InputChange("lost", why))
+        source.state, source.reason = "running", "device 0 'system' (JACK Audio Connection Kit) is back"
+        status.input_changed(InputChange("running", source.reason))
+        status(FakeEngine())
+        status.end()
+    lines = err.text.split("\n")
+    assert lines[0].startswith("\rframe") and lines[0].endswith(f"  input lost: {why}")
+    assert lines[1] == f"syncviolin: warning: input lost: {why}; trying again by name every 1 s"
+    assert lines[2] == f"syncviolin: input running again: {source.reason}"
+    assert lines[3].startswith("\rframe") and "input" not in lines[3]
