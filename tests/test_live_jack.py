@@ -247,10 +247,10 @@ def test_run_reconnects_when_the_server_comes_back(test_models, tmp_path):
         line = child.stdout.readline()
         assert line.strip() == "streaming", line + child.stderr.read()
         for k in (1, 2):
-            time.sleep(2.0)
+            time.sleep(2.0 if k == 1 else 3.0)
             _stop_jack(server)
             marks[f"stop{k}"] = time.monotonic()
-            time.sleep(3.0)
+            time.sleep(4.0)
             server = _restart_jack(server, tmp_path)
             marks[f"start{k}"] = time.monotonic()
         time.sleep(4.0)
@@ -282,19 +282,23 @@ def test_run_reconnects_when_the_server_comes_back(test_models, tmp_path):
     spans = [(marks["stop1"], marks["start1"], marks["stop2"]),
              (marks["stop2"], marks["start2"], marks["end"])]
     last = max(before)
+    t_last = max(t for t, _ in frames if t < marks["stop1"])
     for stop, start, nxt in spans:
-        # the server is away: a loss is noticed within the stall time, then no frames and lost/waiting
-        away = states_in(stop + 2.5, start)
+        # the server is away: a loss is noticed within the stall time (2 s) and the status period (1 s),
+        # then no frames, and the status says lost, then waiting
+        away = states_in(stop + 3.0, start)
         assert away and away <= {"lost", "waiting"}, states_in(stop, start)
         assert "lost" in states_in(stop, start) and "waiting" in states_in(stop, start + 3.0)
-        assert not frames_in(stop + 2.5, start)
-        # back: running again within 3 s, frames numbered above the ones before
+        assert not frames_in(stop + 3.0, start)
+        # back: running again, frames numbered above the ones before, in order, the numbers jumping by
+        # about the time away (frame numbers keep counting time)
         after = frames_in(start, nxt)
-        assert len(after) > 30, (len(after), states_in(start, nxt))
+        assert len(after) > 60, (len(after), states_in(start, nxt))
         assert "running" in states_in(start, nxt)
-        assert min(after) > last, (min(after), last)
-        assert after == sorted(after)
-        last = max(after)
+        assert after == sorted(after) and min(after) > last, (min(after), last)
+        dt = min(t for t, f in frames if f == min(after)) - t_last
+        assert 0.6 * dt * 60 <= min(after) - last <= 1.4 * dt * 60 + 60, (min(after) - last, dt)
+        last, t_last = max(after), max(t for t, f in frames if f == max(after))
     st = json.loads(stats.read_text())
     assert st["input"]["losses"] == 2 and st["input"]["reconnects"] == 2, st["input"]
     assert st["input"]["state"] == "running" and "'system'" in st["input"]["last_loss"], st["input"]
