@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -879,8 +879,9 @@ class ReconnectingSource(_Source):
     Every connection runs in a process of its own (:mod:`realtime.device_worker`: a PortAudio that
     used a JACK server that has gone cannot be reinitialised in the same process). When the device
     fails (the stream stops or stalls, the callback fails, the worker dies) the state becomes
-    ``"lost"`` with the reason, and every ``retry_seconds`` a new worker looks for the device by its
-    name and host API (indices change when devices come back; state ``"waiting"``). Once a new stream
+    ``"lost"`` with the reason; ``retry_seconds`` later a waiting worker starts, which looks for the
+    device by its name and host API every ``retry_seconds`` (indices change when devices come back;
+    state ``"waiting"``; a waiting worker that dies is replaced as long after). Once a new stream
     delivers, the state is ``"running"`` again and the first chunk of the new stream has
     ``new_stream`` set (the engine resets its states and lets the frame numbers jump by the gap).
     While lost, :meth:`chunks` yields an empty chunk every :data:`HEARTBEAT_SECONDS`, so that the
@@ -916,7 +917,7 @@ class ReconnectingSource(_Source):
         *,
         stall_seconds: float = STALL_SECONDS,
         retry_seconds: float = RETRY_SECONDS,
-        on_change: Any = None,
+        on_change: Callable[[InputChange], None] | None = None,
         command: list[str] | None = None,
     ) -> None:
         super().__init__()
