@@ -11,8 +11,9 @@ new worker to retry.
 Messages on stdout, each ``kind`` (1 byte) + payload length (uint32, little-endian) + payload:
 
 - ``R`` ready: JSON ``{"name", "hostapi", "label", "describe", "samplerate"}``;
-- ``C`` a chunk: :data:`CHUNK_HEAD` (t_handover, media_time, overflow, device_overflow, sanitized,
-  clipped; the last two counted since the start of this connection) + float32 samples;
+- ``C`` a chunk: :data:`realtime.sources.CHUNK_HEAD` (t_handover, media_time, overflow,
+  device_overflow, sanitized, clipped; the last two counted since the start of this connection) +
+  float32 samples;
 - ``W`` waiting (with ``retry_seconds``): the device is not there yet; why, UTF-8. The worker tries again
   every ``retry_seconds``, reinitialising PortAudio in between (``sd._terminate()`` / ``sd._initialize()``:
   PortAudio lists the devices, and sees a JACK server, only as they were when it was initialised; safe
@@ -27,15 +28,13 @@ from __future__ import annotations
 
 import json
 import signal
-import struct
 import sys
 import time
 from typing import BinaryIO
 
 import numpy as np
 
-HEADER = struct.Struct("<cI")  # kind, payload bytes
-CHUNK_HEAD = struct.Struct("<ddIIII")  # t_handover, media_time, overflow, device_overflow, sanitized, clipped
+from realtime.sources import CHUNK_HEAD, HEADER  # the messages' layout, shared with the reading side
 
 
 def write_message(out: BinaryIO, kind: bytes, payload: bytes) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import atexit
 import os
 import queue
+import struct
 import subprocess
 import sys
 import threading
@@ -40,6 +41,12 @@ RING_SECONDS = 2.0  # default ring capacity, s of source audio
 STALL_SECONDS = 2.0  # live input: no callback for this long is reported as a stall
 FILE_FORMATS = "wav, flac, ogg (vorbis/opus) or mp3"
 DEVICES_HINT = "see `syncviolin devices` for the devices PortAudio sees"
+
+
+#: the device worker's messages (:mod:`realtime.device_worker`): kind (1 byte) + payload bytes, and a
+#: chunk's head (t_handover, media_time, overflow, device_overflow, sanitized, clipped) before its samples
+HEADER = struct.Struct("<cI")
+CHUNK_HEAD = struct.Struct("<ddIIII")
 
 
 class SourceError(EngineError):
@@ -1010,8 +1017,6 @@ class ReconnectingSource(_Source):
     @staticmethod
     def _read(proc: subprocess.Popen, q: queue.Queue) -> None:
         """Reader thread: the worker's messages into ``q``; (b"", b"") at the end of its output."""
-        from realtime.device_worker import HEADER
-
         out = proc.stdout
         assert out is not None
         try:
@@ -1045,8 +1050,6 @@ class ReconnectingSource(_Source):
             self._proc = None
 
     def _chunk(self, payload: bytes) -> Chunk:
-        from realtime.device_worker import CHUNK_HEAD
-
         t, media, overflow, dev_overflow, sanitized, clipped = CHUNK_HEAD.unpack_from(payload)
         self.sanitized_samples += sanitized - self._counts[0]
         self.clipped_samples += clipped - self._counts[1]
