@@ -34,7 +34,7 @@ Where none is heard:
 - *a double stop*: the tracker hears one pitch (usually the upper or louder note), and the
   decoder places that one.
 
-numpy only; about 10–20 µs a frame.
+numpy only; about 25 µs a frame on the demo (p50, `syncviolin bench` prints it).
 """
 
 from __future__ import annotations
@@ -57,6 +57,8 @@ LOW_G_FROM = L.VIOLIN_LOWEST_MIDI - 1.4
 HARMONIC_LEAPS = frozenset((12, 19, 24))
 #: the heads whose posteriors smoothing_s averages: where the hand is changes slowly, the finger each note
 SMOOTHED_HEADS = ("string", "position")
+#: transition matrices kept, one per (previous note, note) pair (each at most ~60 × 60 float64)
+TRANSITION_CACHE = 256
 N_STATES = FG.N_STRINGS * L.N_POSITIONS * FG.N_FINGERS  # every (string, position, finger)
 _OFFSET = {h: sum(L.N_CLASSES[g] for g in FINGERING_HEADS[:i]) for i, h in enumerate(FINGERING_HEADS)}
 
@@ -182,6 +184,8 @@ class FingeringDecoder:
         self._avg: dict[str, np.ndarray] | None = None  # the averaged posteriors (smoothing_s > 0)
         self._prev: np.ndarray | None = None  # the previous note frame's candidate states …
         self._delta: np.ndarray | None = None  # … and their scores
+        self._prev_note = -1  # … and their note
+        self._trans_cache: dict[tuple[int, int], np.ndarray] = {}
         self._unheard = 0
         self.decoded = 0  # frames placed among the heard note's fingerings
         self.held = 0  # frames that kept the last fingering through a gap in the pitch or a passing pitch
@@ -253,19 +257,17 @@ class FingeringDecoder:
         cfg, floor = self.cfg, self._log_floor
         states, prior = self._cands[note]
         s, p, f = _S[states], _P[states], _F[states]
-        emit = (np.maximum(np.log(np.maximum(post["string"][s], 1e-30)), floor)
-                + np.maximum(np.log(np.maximum(post["position"][p], 1e-30)), floor)
-                + np.maximum(np.log(np.maximum(post["finger"][f], 1e-30)), floor) - prior)
+        # each head's log posteriors once (a dozen classes), then gathered for the candidates
+        log_s = np.maximum(np.log(np.maximum(post["string"], 1e-30)), floor)
+        log_p = np.maximum(np.log(np.maximum(post["position"], 1e-30)), floor)
+        log_f = np.maximum(np.log(np.maximum(post["finger"], 1e-30)), floor)
+        emit = log_s[s] + log_p[p] + log_f[f] - prior
         if self._prev is None or self._delta is None:
             delta = emit
         else:
-            i = self._prev
-            trans = (cfg.shift * (_P[i][:, None] != p[None, :])
-                     + cfg.shift_per_st * np.abs(_HAND_ST[i][:, None] - _HAND_ST[states][None, :])
-                     + cfg.crossing * np.abs(_S[i][:, None] - s[None, :]))
-            delta = emit + np.max(self._delta[:, None] - trans, axis=0)
+            delta = emit + np.max(self._delta[:, None] - self._transitions(self._prev_note, note), axis=0)
         delta = delta - delta.max()
-        self._prev, self._delta = states, delta
+        self._prev, self._delta, self._prev_note = states, delta, note
         best = int(states[int(np.argmax(delta))])
         if self.chosen is not None and self._chosen_for == note:  # the hysteresis holds within a note
             at = np.flatnonzero(states == self.chosen)
@@ -273,6 +275,23 @@ class FingeringDecoder:
                 return self.chosen
         self.chosen, self._chosen_for = best, note
         return best
+
+
+    def _transitions(self, prev_note: int, note: int) -> np.ndarray:
+        """The transition costs from the candidates of ``prev_note`` to those of ``note``: they depend on
+        the two notes only, so the last few pairs are kept (within a note every frame has the same)."""
+        key = (prev_note, note)
+        trans = self._trans_cache.get(key)
+        if trans is None:
+            cfg = self.cfg
+            i, j = self._cands[prev_note][0], self._cands[note][0]
+            trans = (cfg.shift * (_P[i][:, None] != _P[j][None, :])
+                     + cfg.shift_per_st * np.abs(_HAND_ST[i][:, None] - _HAND_ST[j][None, :])
+                     + cfg.crossing * np.abs(_S[i][:, None] - _S[j][None, :]))
+            if len(self._trans_cache) >= TRANSITION_CACHE:
+                self._trans_cache.pop(next(iter(self._trans_cache)))  # the oldest pair
+            self._trans_cache[key] = trans
+        return trans
 
 
 def fingering_row(string: int, position: int, finger: int, out: np.ndarray | None = None) -> np.ndarray:
