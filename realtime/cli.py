@@ -600,6 +600,7 @@ def cmd_run(a) -> int:
     if isinstance(device, str) and device.isdigit():
         device = int(device)
     try:
+        source: LiveSource | ReconnectingSource
         if a.reconnect:
             source = ReconnectingSource(device=device, channel=a.channel, samplerate=a.samplerate,
                                         blocksize=a.blocksize)

@@ -201,7 +201,7 @@ class Engine:
         self._reset_states()
         self.frame_offset = 0  # frames skipped so far (frame numbers jump by them)
         self._last_sent_slot = -1
-        self._last_media = None  # media time of the newest chunk with samples
+        self._last_media: float | None = None  # media time of the newest chunk with samples
         self.stats = EngineStats()
         self._next_status = time.perf_counter() + STATUS_PERIOD_S
         self.current: Frame | None = None

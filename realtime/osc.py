@@ -305,8 +305,8 @@ def status_datagram(fps: float, p50_ms: float, p99_ms: float, dropped: int, upti
     :data:`MAX_DATAGRAM` bytes, the rest as ``+N`` (how many were left out)."""
     if not (input_state.isascii() and input_state.isalpha() and input_state.islower()):
         raise OscError(f"expected an input state of lowercase letters (e.g. 'running'), got {input_state!r}")
-    fixed = [float(fps), float(p50_ms), float(p99_ms), int(dropped), float(uptime_s), input_state,
-             int(bad_blocks), int(osc_errors), int(failing)]
+    fixed: list[int | float | str] = [float(fps), float(p50_ms), float(p99_ms), int(dropped), float(uptime_s),
+                                      input_state, int(bad_blocks), int(osc_errors), int(failing)]
     room = MAX_DATAGRAM - len(encode_message(ADDR_STATUS, [*fixed, ""])) - 8  # 8: "+N" and its padding
     parts: list[str] = []
     used = -1
@@ -461,10 +461,11 @@ class DestinationLink:
     def to_json(self, now: float | None = None) -> dict:
         """This destination's books for ``--json-stats`` (times as ISO 8601 wall-clock, seconds)."""
         now = time.monotonic() if now is None else now
-        failing = self.failing(now) and self.failing_since is not None
+        since_t = self.failing_since
+        failing = self.failing(now) and since_t is not None
         since = None
-        if failing:
-            wall = datetime.now(timezone.utc) - timedelta(seconds=now - self.failing_since)
+        if failing and since_t is not None:
+            wall = datetime.now(timezone.utc) - timedelta(seconds=now - since_t)
             since = wall.isoformat(timespec="seconds")
         route = self.route
         address = None
@@ -474,7 +475,7 @@ class DestinationLink:
                 "errors": self.error_count, "errors_by_kind": dict(self.errors),
                 "resolve_failures": self.resolve_failures, "last_error": self.last_error,
                 "failing": failing, "failing_since": since,
-                "failing_s": round(now - self.failing_since, 1) if failing else None}
+                "failing_s": round(now - since_t, 1) if failing and since_t is not None else None}
 
 
 class OscOutput:

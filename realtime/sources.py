@@ -969,7 +969,8 @@ class ReconnectingSource(_Source):
         messages arrive in a new ``_queue``."""
         import json
 
-        self._queue = q = queue.Queue()
+        q: queue.Queue = queue.Queue()
+        self._queue = q
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")

@@ -26,6 +26,7 @@ import itertools
 import json
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -112,7 +113,7 @@ def load_cache(path: Path, key: str) -> list[dict] | None:
     with np.load(path, allow_pickle=False) as z:
         if str(z["key"]) != key:
             return None
-        recs = [{} for _ in range(int(z["n"]))]
+        recs: list[dict] = [{} for _ in range(int(z["n"]))]
         for name in z.files:
             if "/" in name:
                 i, k = name.split("/", 1)
@@ -155,6 +156,7 @@ def stream_all(data: Path, model: Path, *, split: str, cache: Path, jobs: int = 
     _open(str(model))
     items = [(str(f), seconds, rule) for f in files]
     recs = []
+    it: Iterator[dict]
     if jobs <= 1:
         it = map(_stream_path, items)
         pool_ = None
