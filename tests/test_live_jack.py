@@ -256,7 +256,7 @@ def test_run_reconnects_when_the_server_comes_back(test_models, tmp_path):
         time.sleep(4.0)
         marks["end"] = time.monotonic()
         child.send_signal(signal.SIGINT)
-        out, err = child.communicate(timeout=20)
+        out, err = child.communicate(timeout=60)  # only bounds a hang: under load the exit took over 20 s
     finally:
         if child.poll() is None:
             child.kill()

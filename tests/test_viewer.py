@@ -426,7 +426,7 @@ def test_main_view_runs_until_ctrl_c():
         out.close()
         assert f is not None and f["index"] == 3 and np.allclose(f["joints"], POSE, atol=1e-4)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(10) == 0
+        assert proc.wait(30) == 0  # only bounds a hang: under load 10 s was not always enough
         assert "frames shown" in proc.stderr.read()
     finally:
         if proc.poll() is None:
@@ -447,7 +447,7 @@ def test_main_view_warns_once_when_served_beyond_the_loopback():
         assert warning.startswith("syncviolin: warning: the view page is served on 0.0.0.0:")
         assert "use 127.0.0.1 to keep it local" in warning
         proc.terminate()
-        assert proc.wait(10) == 0
+        assert proc.wait(30) == 0  # only bounds a hang: under load 10 s was not always enough
         assert "warning" not in proc.stderr.read()  # once
     finally:
         if proc.poll() is None:
