@@ -33,7 +33,7 @@ import numpy as np
 
 from models import labels as L
 
-from .held_out_timbre import GOAL_HEADS, decoder_config, pool, score_codes
+from .held_out_timbre import GOAL_HEADS, decoder_config, load_streamable, pool, score_codes
 
 CACHE_VERSION = 1
 
@@ -41,18 +41,10 @@ CACHE_VERSION = 1
 def stream_take(path: Path, stepper, seconds: float | None = None, rule: bool = True) -> dict:
     """One take streamed through the engine: what the decoder reads, the labels, and (``rule``) the rule's
     answer (pYIN over the take: 0.4 CPU s per s of audio, twenty times the engine)."""
-    from offline_train.training.data import load_take
+    from .evaluate import pitch_lowest_position, stream_model_file
 
-    from .evaluate import EvalError, pitch_lowest_position, stream_model_file
-
-    take = load_take(Path(path))
-    if stepper.fps != take.fps:
-        raise EvalError(f"{path}: a {take.fps} fps take for a {stepper.fps} fps model")
-    with np.load(path, allow_pickle=False) as z:
-        if "audio" not in z.files:
-            raise EvalError(f"{path}: no audio; the decoder is tuned on what the engine hears")
-        audio, sr, mel = z["audio"].astype(np.float32), int(z["sr"]), z["mel"].astype(np.float32)
-        source = str(z["source"]) if "source" in z.files else ""
+    take, audio, sr, mel, meta = load_streamable(path, stepper)
+    source = meta["source"]
     n = len(take) if seconds is None else min(len(take), int(round(seconds * take.fps)))
     if n < len(take):  # notes past the end fall outside every frame and are not counted
         take = dataclasses.replace(take, mel=take.mel[:n], labels=take.labels[:n], joints=take.joints[:n])

@@ -136,26 +136,35 @@ def decoder_config(settings: list[str] | dict | None):
     return DecoderConfig(**kw)
 
 
-def score_take(path: Path, stepper=None, decoder=None) -> dict:
-    """Stream one built take through the engine and score it (:func:`score_codes`) beside the rule;
-    ``decoder``: the fingering decoder's settings (default those given to :func:`_open`, else the
-    engine's)."""
+def load_streamable(path: Path, stepper):
+    """A built take with what the engine hears of it: ``(take, audio, sr, mel, meta)``, ``meta`` its
+    source, sound, room and piece; checked against the model's frame rate."""
     from offline_train.training.data import load_take
 
-    from .evaluate import EvalError, pitch_lowest_position, stream_model_file
+    from .evaluate import EvalError
 
-    st = stepper if stepper is not None else _STEPPER
-    if st is None:
-        raise EvalError("no model file is open (call _open(MODEL) first, or pass stepper=)")
     take = load_take(Path(path))
-    if st.fps != take.fps:
-        raise EvalError(f"{path}: a {take.fps} fps take for a {st.fps} fps model")
+    if stepper.fps != take.fps:
+        raise EvalError(f"{path}: a {take.fps} fps take for a {stepper.fps} fps model")
     with np.load(path, allow_pickle=False) as z:
         if "audio" not in z.files:
             raise EvalError(f"{path}: no audio; the engine is scored on audio, as it hears it")
         audio, sr = z["audio"].astype(np.float32), int(z["sr"])
         mel = z["mel"].astype(np.float32)
         meta = {k: str(z[k]) if k in z.files else "" for k in ("source", "sound", "room", "piece")}
+    return take, audio, sr, mel, meta
+
+
+def score_take(path: Path, stepper=None, decoder=None) -> dict:
+    """Stream one built take through the engine and score it (:func:`score_codes`) beside the rule;
+    ``decoder``: the fingering decoder's settings (default those given to :func:`_open`, else the
+    engine's)."""
+    from .evaluate import EvalError, pitch_lowest_position, stream_model_file
+
+    st = stepper if stepper is not None else _STEPPER
+    if st is None:
+        raise EvalError("no model file is open (call _open(MODEL) first, or pass stepper=)")
+    take, audio, sr, mel, meta = load_streamable(path, st)
     out = stream_model_file(st, take, audio, sr, decoder=decoder if decoder is not None else _DECODER)
     answers = {"engine": out.codes(), "network": network_codes(out.posteriors),
                "rule": pitch_lowest_position(audio, sr, len(take), take.fps, mel=mel)}
