@@ -36,6 +36,7 @@ from .events import HoldConfig
 from .fingering import DecoderConfig
 from .onsets import OnsetConfig
 from .pitch import PitchConfig, PitchStream
+from .signals import stop_on_signals
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
@@ -525,28 +526,29 @@ def report(engine, a, source=None, osc=None) -> dict:
 
 
 def stream(engine, source, status: StatusLine, *, flush: bool, stop_after: float | None = None) -> None:
-    """Run the engine over the source in a worker thread; Ctrl-C (or ``stop_after`` s) stops it cleanly."""
+    """Run the engine over the source in a worker thread; Ctrl-C, SIGTERM (or ``stop_after`` s) stop it
+    cleanly: the engine ends, the source closes and the caller reports."""
     from .engine import prepare_for_realtime
 
     worker = threading.Thread(target=engine.run, args=(source.chunks(),), kwargs={"flush": flush},
                               name="syncviolin-engine", daemon=True)
     prepare_for_realtime()
-    worker.start()
     deadline = None if stop_after is None else time.perf_counter() + stop_after
-    try:
-        while worker.is_alive():
-            worker.join(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.perf_counter())))
-            if deadline is not None and time.perf_counter() >= deadline:
+    with stop_on_signals(threading.Event()) as stop:
+        worker.start()
+        try:
+            while worker.is_alive() and not stop.is_set():
+                worker.join(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.perf_counter())))
+                if deadline is not None and time.perf_counter() >= deadline:
+                    break
+        except KeyboardInterrupt:  # a second signal while stopping (or one outside the main thread)
+            pass
+        finally:
+            if worker.is_alive():
                 engine.stop()
                 source.close()
                 worker.join(2.0)
-                break
-    except KeyboardInterrupt:
-        engine.stop()
-        source.close()
-        worker.join(2.0)
-    finally:
-        status.end()
+            status.end()
 
 
 # ---------------------------------------------------------------- commands
@@ -669,25 +671,7 @@ class ListenStatus:
             print(file=sys.stderr)
 
 
-def _stop_on_signals(stop: threading.Event) -> dict:
-    """SIGINT and SIGTERM set ``stop`` (a second one while stopping interrupts); returns the old handlers.
-    Only in the main thread (elsewhere signals cannot be caught: nothing is changed)."""
-    import signal
-
-    if threading.current_thread() is not threading.main_thread():
-        return {}
-
-    def handler(signum, frame):
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-
-    return {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-
-
 def cmd_listen(a) -> int:
-    import signal
-
     from .capture import Capture, Writer, listen
 
     if not 1 <= a.port <= 65535:
@@ -701,10 +685,8 @@ def cmd_listen(a) -> int:
     cap = Capture(a.coords, max_gap=int(min(max_gap, 2**32)), log=log)
     writer = Writer(a.out, a.fps, a.audio, log=log)
     status = None if a.quiet else ListenStatus(writer)
-    stop = threading.Event()
-    old = _stop_on_signals(stop)
     failed: BaseException | None = None
-    try:
+    with stop_on_signals(threading.Event()) as stop:
         try:
             listen(a.port, host=a.host, coords=a.coords, idle_s=a.idle, wait_s=a.wait, log=log, cap=cap,
                    writer=writer, checkpoint_s=a.checkpoint, stop=stop, status=status)
@@ -726,9 +708,6 @@ def cmd_listen(a) -> int:
             print(f"syncviolin listen: stopped by an error; everything received is in {path}",
                   file=sys.stderr)
             raise failed
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
     return 0
 
 

@@ -114,6 +114,43 @@ def test_a_paced_replay_to_a_refusing_destination_beside_a_good_one(test_models,
     assert any(" INFO 150 frames, 0 dropped" in s for s in lines)
 
 
+def _as_a_background_job() -> None:
+    """What a shell without job control does to a job it starts with ``&``: SIGINT ignored."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_looped_replay_stops_cleanly_on_a_signal(test_models, tone, tmp_path, sig):
+    """`replay --loop` until a signal (systemd's SIGTERM, or SIGINT to a job started with SIGINT ignored):
+    the engine stops, the report and the stats are written, exit 0."""
+    import signal
+
+    rx = Raw()
+    stats = tmp_path / "s.json"
+    proc = subprocess.Popen([sys.executable, "-m", "realtime", "replay", str(tone), "--loop", "--quiet",
+                             "--model", str(test_models[0]), "--osc", f"127.0.0.1:{rx.port}",
+                             "--json-stats", str(stats)], cwd=REPO, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_a_background_job)
+    try:
+        t_end = time.monotonic() + 60
+        while not rx.args(ADDR_JOINTS) and time.monotonic() < t_end and proc.poll() is None:
+            time.sleep(0.1)
+        assert rx.args(ADDR_JOINTS), proc.stderr.read() if proc.poll() is not None else "no frames"
+        proc.send_signal(getattr(signal, sig))
+        assert proc.wait(30) == 0  # only bounds a hang
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        rx.close()
+    st = json.loads(stats.read_text())
+    assert st["sent"] >= 1 and "Traceback" not in err
+    assert [a[0] for a in rx.args(ADDR_JOINTS)] == list(range(st["sent"]))  # nothing sent after the report
+
+
 def test_a_hostname_that_does_not_resolve_is_a_warning_beside_another(test_models, tone, tmp_path, capsys):
     rx = Raw()
     stats = tmp_path / "s.json"

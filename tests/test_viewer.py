@@ -408,8 +408,10 @@ def test_main_view_runs_until_ctrl_c():
         udp = s.getsockname()[1]
     code = f"from realtime.viewer import main_view; raise SystemExit(main_view('127.0.0.1:{udp}', " \
            "'127.0.0.1:0', 'unity'))"
+    # started with SIGINT ignored, as a shell without job control starts a job with `&`: it stops all the same
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         line = proc.stderr.readline()
         assert line.startswith("syncviolin view: open http://127.0.0.1:"), line

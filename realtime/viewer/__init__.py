@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 import threading
 
+from ..signals import stop_on_signals
 from .osc_in import OscListener, parse_hostport, to_native
 from .server import ViewerServer, exposure_warning, skeleton_info
 
@@ -24,8 +25,6 @@ def main_view(listen: str, http: str, coords: str) -> int:
     0. Raises :class:`realtime.errors.EngineError` for a bad address or a port in use. Prints one warning
     line when the page is served beyond the loopback, and the first few bad datagrams' reasons.
     """
-    import signal
-
     osc_host, osc_port = parse_hostport(listen, "--listen")
     http_host, http_port = parse_hostport(http, "--http")
     viewer = ViewerServer(http_host, http_port)
@@ -40,25 +39,20 @@ def main_view(listen: str, http: str, coords: str) -> int:
     except BaseException:
         listener.close()
         raise
-    stop = threading.Event()
-    old = None
-    if threading.current_thread() is threading.main_thread():  # before the first line: a SIGTERM from then on
-        old = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())  # stops it cleanly
     try:
-        print(f"syncviolin view: open {viewer.url}  (OSC in on udp {osc_host}:{listener.port}, "
-              f"coords {coords}; Ctrl-C to stop)", file=sys.stderr, flush=True)
-        warning = exposure_warning(viewer.host, viewer.port, "the view page")
-        if warning:
-            print(warning, file=sys.stderr, flush=True)
-        while not stop.wait(0.5):
-            pass
-    except KeyboardInterrupt:
+        with stop_on_signals(threading.Event()) as stop:
+            print(f"syncviolin view: open {viewer.url}  (OSC in on udp {osc_host}:{listener.port}, "
+                  f"coords {coords}; Ctrl-C to stop)", file=sys.stderr, flush=True)
+            warning = exposure_warning(viewer.host, viewer.port, "the view page")
+            if warning:
+                print(warning, file=sys.stderr, flush=True)
+            while not stop.wait(0.5):
+                pass
+    except KeyboardInterrupt:  # a second signal while stopping
         pass
     finally:
         listener.close()
         viewer.close()
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
     print(f"syncviolin view: {listener.published} frames shown, {listener.datagrams} datagrams, "
           f"bad_datagrams {listener.bad_datagrams}", file=sys.stderr)
     return 0
