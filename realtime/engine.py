@@ -26,7 +26,11 @@ pace (the median compute time per second of audio of the last
 unpaced catch-up). That is the case after a pause of the machine:
 the engine is fast but everything waited, and answering the backlog costs a
 few milliseconds, where skipping it would lose frames for nothing. Those
-frames are counted as ``caught_up`` (their latency counts as it was). A chunk
+frames are counted as ``caught_up`` (their latency counts as it was). Stale
+chunks are answered so for :data:`CATCH_UP_FRAMES` frame periods at most
+after the first: under a lasting overload (a CPU hog) the pace misleads —
+the chunks between preemptions are quick — and the engine then skips stale
+audio until a chunk is fresh again (``docs/overload.py`` measures it). A chunk
 that fails (bad samples, a runtime error) is counted and reported; the loop
 goes on.
 """
@@ -226,6 +230,7 @@ class Engine:
         for j, h in enumerate(L.HEADS):
             self._prev_heads[j, : L.N_CLASSES[h]] = np.eye(L.N_CLASSES[h])[L.NONE[h]]
         self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
+        self._catching_up_since: float | None = None  # when the stale chunks answered since a fresh one began
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
 
     def restart(self, gap_s: float = 0.0) -> None:
@@ -273,7 +278,9 @@ class Engine:
             if len(samples):
                 self._last_media = float(chunk.media_time)
             stale = self.max_lag_s is not None and t_took - chunk.t_handover > self.max_lag_s
-            if stale and not self._can_catch_up(t_took - chunk.t_handover):
+            if not stale:
+                self._catching_up_since = None
+            if stale and not self._can_catch_up(t_took - chunk.t_handover, t_took):
                 self._skip(len(samples))
             elif len(samples):
                 check_mono(samples, "chunk")
@@ -309,11 +316,18 @@ class Engine:
     def _ready(self) -> int:
         return min(len(self._mel_wait), len(self._pitch_wait))
 
-    def _can_catch_up(self, lag_s: float) -> bool:
+    def _can_catch_up(self, lag_s: float, t_took: float) -> bool:
         """Whether a backlog of ``lag_s`` seconds is answered within CATCH_UP_FRAMES frame periods at the
-        recent pace (False before any chunk was timed)."""
+        recent pace (False before any chunk was timed), and the stale chunks answered since the last fresh
+        one took no longer than that: under a lasting overload the pace misleads (the chunks between
+        preemptions are quick), and the engine then skips to the newest audio instead of staying behind."""
         pace = self._load.percentile(50)  # the median: a chunk that a pause of the machine hit does not count
-        return math.isfinite(pace) and lag_s * pace <= CATCH_UP_FRAMES / self.fps
+        budget = CATCH_UP_FRAMES / self.fps
+        if not (math.isfinite(pace) and lag_s * pace <= budget):
+            return False
+        if self._catching_up_since is None:
+            self._catching_up_since = t_took
+        return t_took - self._catching_up_since <= budget
 
     def _skip(self, n_samples: int) -> None:
         n = int(round(n_samples / self.hop))

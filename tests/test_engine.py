@@ -206,11 +206,12 @@ def test_stale_chunks_are_skipped_and_counted(test_models):
     assert len(rec.frames) == (len(x) - 4000) // HOP
 
 
-def _stale_after(x: np.ndarray, lag_s: float, n_fresh: int = 10):
-    """n_fresh chunks of 2000 samples handed over as they are taken, then the rest handed over ``lag_s`` s
-    before they are taken."""
+def _stale_after(x: np.ndarray, lag_s: float, n_fresh: int = 10, n_stale: int | None = None):
+    """n_fresh chunks of 2000 samples handed over as they are taken, then ``n_stale`` (default: the rest)
+    handed over ``lag_s`` s before they are taken, then fresh ones again."""
     for j, c in enumerate(_chunks(x, [2000] * (len(x) // 2000))):
-        yield c if j < n_fresh else Chunk(c.samples, time.perf_counter() - lag_s, c.media_time)
+        stale = j >= n_fresh and (n_stale is None or j < n_fresh + n_stale)
+        yield Chunk(c.samples, time.perf_counter() - lag_s, c.media_time) if stale else c
 
 
 def test_a_stale_backlog_that_is_quick_to_answer_is_caught_up(test_models):
@@ -218,8 +219,8 @@ def test_a_stale_backlog_that_is_quick_to_answer_is_caught_up(test_models):
     x = _audio(2.0)
     rec = Recorder()
     eng = Engine(Stepper(test_models[0]), [rec], max_lag_s=0.05)
-    eng.run(_stale_after(x, 0.3))
-    assert eng.stats.dropped == 0 and eng.stats.caught_up == len(rec.frames) - 10 * 2000 // HOP
+    eng.run(_stale_after(x, 0.3, n_stale=4))  # 4 × 2000 samples: the 0.3 s that waited
+    assert eng.stats.dropped == 0 and eng.stats.caught_up == 4 * 2000 // HOP
     assert [f.index for f in rec.frames] == list(range(len(x) // HOP))  # nothing skipped
     assert eng.stats.to_json()["caught_up"] == eng.stats.caught_up
 
@@ -236,6 +237,29 @@ def test_a_stale_backlog_is_skipped_when_the_engine_is_slow_or_the_lag_long(test
         eng.run(_stale_after(x, lag))
         assert eng.stats.caught_up == 0 and eng.stats.dropped == (len(x) - 10 * 2000) // HOP
         assert len(rec.frames) == 10 * 2000 // HOP
+
+
+def test_stale_chunks_are_answered_for_a_few_frame_periods_at_most_then_skipped(test_models, monkeypatch):
+    """A lasting overload: every chunk stale, each quick to answer but the backlog never shrinking. The
+    engine answers stale chunks for CATCH_UP_FRAMES frame periods of its own time, then skips to the
+    newest audio until a chunk is fresh again (here: never)."""
+    from realtime import engine as E
+
+    clock = [100.0]
+    monkeypatch.setattr(E.time, "perf_counter", lambda: clock[0])
+    x = _audio(2.0)
+
+    def slowish(frame):  # each frame takes 10 ms of the engine's clock: under a frame period (16.7 ms)
+        clock[0] += 0.01
+
+    rec = Recorder()
+    eng = Engine(Stepper(test_models[0]), [rec, slowish], max_lag_s=0.05)
+    eng.run(_stale_after(x, 0.1, n_fresh=10))
+    fresh = 10 * 2000 // HOP
+    budget = E.CATCH_UP_FRAMES / (SR / HOP)  # 4 frame periods, s
+    assert 0 < eng.stats.caught_up <= budget / 0.01 + 2000 // HOP
+    assert eng.stats.dropped == len(x) // HOP - fresh - eng.stats.caught_up
+    assert len(rec.frames) == fresh + eng.stats.caught_up
 
 
 def test_a_paced_replay_catches_up_after_the_engine_thread_stalls(test_models, tmp_path):

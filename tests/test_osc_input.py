@@ -21,9 +21,9 @@ import pytest
 from conftest import stop_process
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from models import skeleton as S
 from realtime import cli
 from realtime.capture import Capture
+from realtime.faults import INT32_MAX, bad_datagrams, joints_message, nested, pose, raw_message
 from realtime.osc import (
     ADDR_JOINTS,
     MAX_BUNDLE_DEPTH,
@@ -32,22 +32,14 @@ from realtime.osc import (
     check_message,
     datagrams_for_frame,
     decode_datagram,
-    encode_bundle,
     encode_message,
     pitch_datagram,
-    status_datagram,
 )
 
 REPO = Path(__file__).resolve().parents[1]
 FPS = 60
 CODES = np.array([1, 2, 3, 4], np.int8)
 CONF = np.array([0.5, 0.25, 0.75, 1.0])
-INT32_MAX = 2**31 - 1
-
-
-def pose(f: int) -> np.ndarray:
-    """A pose that differs in every frame (so a frame recorded in another's place is seen)."""
-    return np.random.default_rng(abs(f)).uniform(-1.0, 2.0, (S.N_JOINTS, 3)).astype(np.float32)
 
 
 def good_frame(f: int) -> list[bytes]:
@@ -56,101 +48,6 @@ def good_frame(f: int) -> list[bytes]:
                                                                                         440.0 + f, 0.5)]
 
 
-def raw_message(address: str, tags: str, payload: bytes) -> bytes:
-    """A message written byte by byte (any type tags, any payload), for what the encoder refuses."""
-    pad = lambda b: b + b"\0" * (4 - len(b) % 4)  # noqa: E731
-    return pad(address.encode()) + pad(tags.encode()) + payload
-
-
-def joints_message(f: int, xyz=None, time_s: float = 0.5) -> bytes:
-    xyz = pose(f) if xyz is None else xyz
-    return raw_message(ADDR_JOINTS, ",if" + "f" * 225, struct.pack(">if225f", f, time_s, *np.ravel(xyz)))
-
-
-def nested(msg: bytes, depth: int) -> bytes:
-    for _ in range(depth):
-        msg = b"#bundle\0" + struct.pack(">Q", 1) + struct.pack(">i", len(msg)) + msg
-    return msg
-
-
-def bad_datagrams(rng: np.random.Generator, far: bool = True) -> list[tuple[str, bytes]]:
-    """One of every class of bad datagram (name, bytes); ``far``: with frame numbers far from the stream."""
-    j = joints_message(3)
-    nan_xyz = pose(3).copy()
-    nan_xyz[7, 1] = np.nan
-    inf_xyz = pose(3).copy()
-    inf_xyz[0, 0] = np.inf
-    rnd = lambda n: rng.integers(0, 256, n, dtype=np.uint8).tobytes()  # noqa: E731
-    out = [
-        ("empty", b""),
-        ("random bytes", b"\x01" + rnd(int(rng.integers(1, 1500)))),
-        ("random bytes, not OSC", b"\xff" + rnd(63)),
-        ("random after our address", raw_message(ADDR_JOINTS, "", b"")[:20] + rnd(900)),
-        ("truncated joints", j[:int(rng.integers(1, len(j)))]),
-        ("truncated in the address", j[:5]),
-        ("oversized joints (bytes left over)", j + rnd(8)),
-        ("oversized: 60000 bytes on our address", raw_message(ADDR_JOINTS, ",if", b"\0" * 8) + rnd(60000)),
-        ("the string first argument (the old crash)", encode_message(ADDR_JOINTS, ["x", 1.0] + [0.0] * 225)),
-        ("joints, too few arguments", encode_message(ADDR_JOINTS, [1, 2.0])),
-        ("joints, one float too many", encode_message(ADDR_JOINTS, [1, 2.0] + [0.0] * 226)),
-        ("joints as doubles", raw_message(ADDR_JOINTS, ",id" + "d" * 225, struct.pack(">id225d", 1, 0.5,
-                                                                                       *np.ravel(pose(1))))),
-        ("joints with a NaN", joints_message(3, nan_xyz)),
-        ("joints with an infinity", joints_message(3, inf_xyz)),
-        ("joints with an infinite time", joints_message(3, time_s=math.inf)),
-        ("joints of a negative frame", joints_message(-5)),
-        ("playing, wrong count", encode_message("/syncviolin/playing", [1, 0.5, 0, 1, 2, 3, 0.5, 0.5, 0.5])),
-        ("playing, code out of range", encode_message("/syncviolin/playing",
-                                                      [1, 0.5, 0, 9, 2, 3, 0.5, 0.5, 0.5, 0.5])),
-        ("playing, a NaN confidence", encode_message("/syncviolin/playing",
-                                                     [1, 0.5, 0, 1, 2, 3, math.nan, 0.5, 0.5, 0.5])),
-        ("pitch, NaN f0", raw_message("/syncviolin/pitch", ",ifff", struct.pack(">ifff", 1, 0.5, math.nan,
-                                                                               0.5))),
-        ("pitch, two arguments", encode_message("/syncviolin/pitch", [5, 0.25])),
-        ("status as strings", encode_message("/syncviolin/status", ["60", "1", "2", "0"])),
-        ("status of four arguments (before uptime, input and errors)",
-         encode_message("/syncviolin/status", [60.0, 1.0, 2.0, 0])),
-        ("status, negative bad blocks", encode_message("/syncviolin/status",
-                                                       [60.0, 1.0, 2.0, 0, 5.0, "running", -1, 0, 0, ""])),
-        ("status, NaN uptime", encode_message("/syncviolin/status",
-                                              [60.0, 1.0, 2.0, 0, math.nan, "running", 0, 0, 0, ""])),
-        ("status, terminal escapes as the input state", encode_message(
-            "/syncviolin/status", [60.0, 1.0, 2.0, 0, 5.0, "\x1b[2Jrunning", 0, 0, 0, ""])),
-        ("event, unknown value", encode_message("/syncviolin/event/bow", [1, 0.5, "sideways"])),
-        ("event, huge string", raw_message("/syncviolin/event/bow", ",ifs",
-                                           struct.pack(">if", 1, 0.5) + b"u" * 60001 + b"\0\0\0")),
-        ("huge address, no NUL", b"/" + b"a" * 65000),
-        ("unknown type tag", raw_message("/syncviolin/joint/pelvis", ",fxf", bytes(12))),
-        ("terminal escapes in an address", encode_message("/syncviolin/joint/\x1b[2J\x1b]0;x\x07", [1])),
-        ("terminal escapes in an event", encode_message("/syncviolin/event/string", [1, 0.5, "\x1b[31mE"])),
-        ("type tags without a comma", raw_message("/syncviolin/pitch", "ifff", bytes(16))),
-        ("string not NUL-terminated", b"/syncviolin/event/bow\0\0\0,ifs\0\0\0\0" + bytes(8) + b"upup"),
-        ("blob of a negative size", raw_message("/x", ",b", struct.pack(">i", -8))),
-        ("blob larger than the datagram", raw_message("/x", ",b", struct.pack(">i", 4000) + bytes(8))),
-        ("unbalanced array", raw_message("/x", ",[i", bytes(4))),
-        ("bundle, truncated time tag", b"#bundle\0\0\0\0"),
-        ("bundle, element size negative", b"#bundle\0" + bytes(8) + struct.pack(">i", -4) + j),
-        ("bundle, element size too large", b"#bundle\0" + bytes(8) + struct.pack(">i", len(j) + 400) + j),
-        ("bundle, element size zero", b"#bundle\0" + bytes(8) + struct.pack(">i", 0) + j),
-        ("bundle, element size not a multiple of 4", b"#bundle\0" + bytes(8) + struct.pack(">i", 7) + j),
-        ("bundle, size field cut", b"#bundle\0" + bytes(8) + b"\0\0"),
-        ("bundle, element not OSC", b"#bundle\0" + bytes(8) + struct.pack(">i", 8) + b"garbage!"),
-        ("bundles nested too deep", nested(encode_message("/syncviolin/event/note", [1, 0.5]),
-                                           MAX_BUNDLE_DEPTH + 1)),
-        ("bundles nested 2000 deep", nested(b"/x\0\0", 2000)),
-        ("bundle, a bad message beside a good one", encode_bundle([
-            status_datagram(60.0, 1.0, 2.0, 0, 5.0, "running", 0, 1, 1, ["127.0.0.1:9000=1!ECONNREFUSED:3"]),
-            encode_message(ADDR_JOINTS, ["x"])])),
-    ]
-    if far:
-        out += [("joints of frame 2147483647", joints_message(INT32_MAX)),
-                ("playing of frame 2147483647",
-                 encode_message("/syncviolin/playing", [INT32_MAX, 0.5, 0, 1, 2, 3, 0.5, 0.5, 0.5, 0.5])),
-                ("joints of a far frame", joints_message(int(rng.integers(10**6, INT32_MAX))))]
-    return out
-
-
-# ---------------------------------------------------------------- the decoder
 def test_decode_reads_what_the_engine_and_python_osc_write():
     for d in good_frame(7) + datagrams_for_frame(7, 0.1, pose(7), CODES, CONF, profile="joints"):
         for m in decode_datagram(d):
