@@ -88,7 +88,7 @@ def bad_datagrams(rng: np.random.Generator, far: bool = True) -> list[tuple[str,
         ("truncated in the address", j[:5]),
         ("oversized joints (bytes left over)", j + rnd(8)),
         ("oversized: 60000 bytes on our address", raw_message(ADDR_JOINTS, ",if", b"\0" * 8) + rnd(60000)),
-        ("the string first argument (the old crash)", encode_message(ADDR_JOINTS, ["x", 1.0] + [0.0] * 225)),
+        ("the string first argument (the old crash)", encode_message(ADDR_JOINTS, ["x", 1.0, *[0.0] * 225])),
         ("joints, too few arguments", encode_message(ADDR_JOINTS, [1, 2.0])),
         ("joints, one float too many", encode_message(ADDR_JOINTS, [1, 2.0] + [0.0] * 226)),
         ("joints as doubles", raw_message(ADDR_JOINTS, ",id" + "d" * 225, struct.pack(">id225d", 1, 0.5,
@@ -347,7 +347,7 @@ def measure_overload(model: str | Path | None = None, *, before_s: float = 5.0, 
             while not watch.rows and engine.poll() is None and time.monotonic() < t_end:
                 time.sleep(0.02)
             if not watch.rows:
-                err = engine.stderr.read() if engine.poll() is not None else ""
+                err = engine.stderr.read() if engine.poll() is not None and engine.stderr else ""
                 raise RuntimeError(f"the engine sent no frame within 60 s{': ' + err if err else ''}")
             sampler.start()
             say(f"streaming; hog of {per_core} busy process(es) per core in {before_s:g} s, for {hog_s:g} s")
@@ -358,7 +358,7 @@ def measure_overload(model: str | Path | None = None, *, before_s: float = 5.0, 
             time.sleep(after_s)
             engine.send_signal(signal.SIGTERM)
             rc = engine.wait(60)
-            err = engine.stderr.read()
+            err = engine.stderr.read() if engine.stderr else ""
         finally:
             sampling.set()
             if engine.poll() is None:
