@@ -24,20 +24,32 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.fingering import FINGER_SPANS_ST, INDEX_NOMINAL_ST
+from models.instrument import (  # noqa: F401  (re-exported: the estimate and the numbers it shares)
+    BODY_LENGTH,
+    BOW_AIM_H,
+    BOW_AIM_S,
+    BOW_LENGTH,
+    BOW_POINT_NAMES,
+    BRIDGE_S,
+    ESTIMATE_CHIN_DROP,
+    ESTIMATE_CHIN_FORWARD,
+    ESTIMATE_ROLL_RAD,
+    NUT_S,
+    STOP_LENGTH,
+    STRING_HEIGHT_BRIDGE,
+    STRING_HEIGHT_NUT,
+    STRING_LENGTH,
+    VIOLIN_LENGTH,
+    VIOLIN_POINT_NAMES,
+    VIOLIN_POINTS_LOCAL,
+    estimate_from_joints,
+)
 
 from . import kinematics as K
 
 # ----------------------------------------------------------------- violin, m ---
-VIOLIN_LENGTH = 0.59  # endpin → scroll tip
-BODY_LENGTH = 0.356
-STRING_LENGTH = 0.328  # vibrating length, nut → bridge
-STOP_LENGTH = 0.195  # top edge of the body → bridge
-BRIDGE_S = BODY_LENGTH - STOP_LENGTH  # 0.161: bridge, from the endpin along a
-NUT_S = BRIDGE_S + STRING_LENGTH  # 0.489: nut, from the endpin
 NECK_HEEL_X = NUT_S - BODY_LENGTH  # 0.133: the neck meets the body, distance from the nut
 FINGERBOARD_LENGTH = 0.270  # from the nut; its end is 58 mm before the bridge
-STRING_HEIGHT_BRIDGE = 0.033  # middle of the string arc above the rim plane, at the bridge
-STRING_HEIGHT_NUT = 0.024  # … at the nut
 STRING_SPACING_BRIDGE = 0.011  # adjacent strings at the bridge (E to G 33 mm)
 STRING_SPACING_NUT = 0.0055  # adjacent strings at the nut (E to G 16.5 mm)
 BOW_PLANE_STEP_RAD = np.deg2rad(13.0)  # bow-plane rotation between adjacent strings (12–15°)
@@ -57,20 +69,9 @@ BODY_OUTLINE = np.array([  # (distance from the endpin along the body, half widt
 CHINREST_LOCAL = np.array([-0.045, 0.040, 0.030])  # chin cup centre (l, s, h): lower bout, G side
 N_STRINGS = 4
 
-# points reported per frame, in this order (DESIGN.md/preview: scroll, nut, bridge, endpin)
-VIOLIN_POINT_NAMES = ("scroll", "nut", "bridge", "endpin")
-VIOLIN_POINTS_LOCAL = np.array([  # (l, s, h)
-    [0.0, VIOLIN_LENGTH, 0.020],  # scroll tip
-    [0.0, NUT_S, STRING_HEIGHT_NUT],  # nut, middle of the strings
-    [0.0, BRIDGE_S, STRING_HEIGHT_BRIDGE],  # bridge top, middle of the strings
-    [0.0, 0.0, 0.0],  # endpin
-])
-
 # ------------------------------------------------------------------- bow, m ---
-BOW_LENGTH = 0.75
 BOW_HAIR_LENGTH = 0.65  # frog end of the hair → tip end
 FROG_STICK_HEIGHT = 0.019  # hair → stick axis at the frog
-BOW_POINT_NAMES = ("frog", "tip")  # the two ends of the hair, reported per frame in this order
 
 # --------------------------------------------------- left hand positions, semitones ---
 # index finger of position 1st..12th above the open string: the fingering planner's table
@@ -230,50 +231,3 @@ def string_point_world(violin_points: np.ndarray, string: np.ndarray, pitch_semi
     """
     pose = violin_pose_from_points(violin_points)
     return pose.string_point(np.asarray(string, dtype=np.float64), stop_distance(pitch_semitones))
-
-
-# ---------------------------------------------------- estimated from joints ---
-ESTIMATE_ROLL_RAD = np.deg2rad(25.0)  # the violin rolled about its long axis, G side up
-ESTIMATE_CHIN_DROP, ESTIMATE_CHIN_FORWARD = 0.01, 0.02  # m: the endpin under the jaw
-BOW_AIM_S, BOW_AIM_H = 0.20, 0.04  # m: the bow crosses the strings here (along the violin, above the top)
-
-
-def estimate_from_joints(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The violin and the bow of a pose that came without them (a stream), from the joints alone.
-
-    The same estimate the browser viewer draws (``realtime/viewer/static/viewer.js``,
-    ``estimateInstrument``): the endpin under the jaw (the neck joint, at the
-    left shoulder's height less 1 cm, 2 cm forward), the long axis towards the
-    left index knuckle, rolled 25° G side up; the bow from the frog between the
-    right thumb and index knuckle through the string line between bridge and
-    fingerboard (:data:`BOW_AIM_S`, :data:`BOW_AIM_H`).
-
-    joints (T, 75, 3) m native frame → violin points (T, 4, 3) (scroll, nut,
-    bridge, endpin) and bow points (T, 2, 3) (frog, tip), float32.
-    """
-    from models.skeleton import INDEX
-
-    j = np.asarray(joints, dtype=np.float64)
-    if j.ndim != 3 or j.shape[2] != 3:
-        raise ValueError(f"expected joints of shape (T, 75, 3), got {j.shape}")
-
-    def unit(v: np.ndarray) -> np.ndarray:
-        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
-
-    at = {name: j[:, INDEX[name]] for name in ("neck", "l_shoulder", "r_shoulder", "l_index_mcp",
-                                                 "r_thumb_ip", "r_index_mcp")}
-    up = np.array([0.0, 0.0, 1.0])
-    fwd = unit(np.cross(up, unit(at["r_shoulder"] - at["l_shoulder"])))
-    chin = np.stack([at["neck"][:, 0], at["neck"][:, 1], at["l_shoulder"][:, 2] - ESTIMATE_CHIN_DROP], -1)
-    chin = chin + ESTIMATE_CHIN_FORWARD * fwd
-    a = unit(at["l_index_mcp"] - chin)
-    n0 = unit(up - (a @ up)[:, None] * a)
-    b0 = np.cross(a, n0)
-    c, s = np.cos(ESTIMATE_ROLL_RAD), np.sin(ESTIMATE_ROLL_RAD)
-    b, n = b0 * c - n0 * s, b0 * s + n0 * c
-    R = np.stack([b, a, n], -1)  # (T, 3, 3), columns b, a, n
-    violin = chin[:, None] + np.einsum("tij,pj->tpi", R, VIOLIN_POINTS_LOCAL)
-    frog = 0.5 * (at["r_thumb_ip"] + at["r_index_mcp"])
-    bow_dir = unit(chin + BOW_AIM_S * a + BOW_AIM_H * n - frog)
-    bow = np.stack([frog, frog + BOW_LENGTH * bow_dir], 1)
-    return violin.astype(np.float32), bow.astype(np.float32)
