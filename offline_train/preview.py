@@ -1,4 +1,4 @@
-"""Draw a dataset file as a violinist would check it: skeleton, violin, bow, labels, sound.
+"""Draw a dataset, infer or listen file as a violinist would check it: skeleton, violin, bow, labels, sound.
 
 ``python -m offline_train.preview PIECE.npz --out FILE`` writes, by the extension of ``FILE``:
 
@@ -40,949 +40,109 @@ key             shape, dtype       meaning
 ``name``        () str             optional: piece name (default: the file's stem)
 ==============  =================  ==========================================================
 
+An ``infer`` file (``syncviolin infer``: the engine's codes ``bow``, ``string``, ``finger``,
+``position`` per frame and ``joints``, no ground truth) and a ``listen`` recording (the layout above,
+``source`` ``osc``) are drawn too, leaving out what they lack: an infer file's sound and log-mel strip
+come from the audio file it names (``audio_file``), else ``--audio FILE``, else it has none
+(``realtime.preview.clip``).
+
 Frames are drawn by updating the artists of one figure and blitting them over a cached
-background (matplotlib Agg), so a 10 s clip at 20 fps renders in a few seconds.
+background (matplotlib Agg), so a 10 s clip at 20 fps renders in a few seconds. The drawing lives in
+:mod:`realtime.preview` (``syncviolin render`` uses it too); this module is its command.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import shutil
-import subprocess
 import sys
-import tempfile
-import zipfile
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
-
-import numpy as np
-
-from models import labels as L
-from models import skeleton as S
-from models.features import FMAX, FMIN, N_MELS
-
-# --------------------------------------------------------------------------- constants
-# layout (inches at scale 1; BASE_DPI dots per inch → 1280 × 720 px)
-FIG_W_IN, FIG_H_IN = 12.8, 7.2
-BASE_DPI = 100
-GIF_SCALE = 0.75  # GIFs are written at 960 × 540 px to stay small
-PANEL_TOP_IN = 0.8  # from the top of the figure to the top of the skeleton panels
-PANEL_H_IN = 4.0  # height of the skeleton panels
-PANEL_LEFT_IN = 0.6
-PANEL_GAP_IN = 0.55
-READOUT_W_IN = 2.75  # the label readout column on the right
-STRIP_LEFT_IN, STRIP_RIGHT_IN = 0.9, 0.25
-MEL_H_IN, TIMELINE_H_IN, STRIP_BOTTOM_IN, STRIP_GAP_IN = 0.8, 0.66, 0.42, 0.04
-MARGIN_M = 0.06  # space around the skeleton inside the panels, metres
-MIN_SPAN_M = 0.3  # smallest axis span, metres (guards a degenerate file)
-
-# time
-DEFAULT_GIF_FPS = 20  # frames per second of a GIF (50 ms: an exact GIF delay)
-DEFAULT_MP4_FPS = 30
-DEFAULT_DURATION_S = 8.0
-STRIP_WINDOW_S = 8.0  # width of the mel/label strip when the clip is longer than SINGLE_PAGE_MAX_S
-SINGLE_PAGE_MAX_S = 12.0  # clips up to this long show their whole length in the strip
-PAGE_LEAD_S = 1.0  # a new strip page starts this long before the cursor
-AUDIO_TOLERANCE_FRAMES = 2  # audio may differ from T / fps by this many frames
-GIF_SIZE_WARN_BYTES = 8 * 2**20
-X264_PRESET, X264_CRF = "veryfast", 23  # H.264 speed preset and constant quality (lower: better)
-AAC_BITRATE = "160k"  # bits per second of the MP4's sound
-GIF_COLOURS = 255  # palette entries; the 256th is the transparent "unchanged" index
-
-# drawing
-BONE_COLOURS = {  # hex colours by body part; tests look for these pixels
-    "torso": "#3b4252",
-    "right_arm": "#d62728",
-    "right_hand": "#ff7f0e",
-    "left_arm": "#1f5fbf",
-    "left_hand": "#17becf",
-    "legs": "#6b8e23",
-}
-PART_LABELS = {"torso": "torso, head", "right_arm": "right (bow) arm", "right_hand": "right hand",
-               "left_arm": "left arm", "left_hand": "left hand", "legs": "legs"}
-BONE_WIDTH_PT = {"torso": 2.6, "right_arm": 2.6, "right_hand": 1.3, "left_arm": 2.6, "left_hand": 1.3,
-                 "legs": 2.6}
-JOINT_SIZE_PT2 = {"torso": 9.0, "right_arm": 9.0, "right_hand": 2.5, "left_arm": 9.0, "left_hand": 2.5,
-                  "legs": 9.0}
-# joint index ranges of the parts (DESIGN.md §5); a bone takes its child's part
-PART_RANGES = {"torso": (0, 9), "right_arm": (9, 13), "right_hand": (13, 36), "left_arm": (36, 40),
-               "left_hand": (40, 63), "legs": (63, 75)}
-VIOLIN_FILL, VIOLIN_EDGE, VIOLIN_LINE = "#ebc592", "#9c6a35", "#9c6a35"  # the body is opaque
-BOW_COLOUR, BOW_ARROW_COLOUR = "#2b2118", "#c2185b"
-BOW_ARROW_M = 0.12  # length of the stroke-direction arrow, metres
-NONE_COLOUR = "#e4e4e4"
-CLASS_COLOURS: dict[str, tuple[str, ...]] = {  # per head, one colour per class code, "none" last
-    "bow": ("#1f77b4", "#d62728", NONE_COLOUR),
-    "string": ("#e6ab02", "#4daf4a", "#377eb8", "#984ea3", NONE_COLOUR),
-    "finger": ("#a6cee3", "#1f78b4", "#33a02c", "#e31a1c", "#ff7f00", NONE_COLOUR),
-    "position": ("#440154", "#482878", "#3e4989", "#31688e", "#26828e", "#1f9e89", "#35b779",
-                 "#6ece58", "#b5de2b", "#fde725", "#fdb42f", "#f07f22", NONE_COLOUR),
-}
-RUN_LABEL_MIN_PX = 13.0  # a label run narrower than this gets no name written in it
-RUN_LABEL_EVERY_S = 2.0  # a long run gets its name written once per this many seconds
-LUMA = np.array([0.299, 0.587, 0.114])  # RGB weights of brightness (ITU-R BT.601), for text on a colour
-MEL_PERCENTILES = (5.0, 99.7)  # colour range of the spectrogram over the whole file
-MEL_TICKS_HZ = (500, 1000, 2000, 4000, 8000)
-
-# views: horizontal and vertical axis as indices into (x, y, z), and whether each runs backwards.
-# front: from the audience (performer's right on the left); side: from the performer's right
-# (audience on the right); top: from above, audience at the bottom (bow against strings).
-VIEWS = {"front": (0, 2), "side": (1, 2), "top": (0, 1)}
-VIEW_FLIP = {"front": (True, False), "side": (False, False), "top": (True, True)}
-VIEW_TITLES = {"front": "front \u2014 from the audience", "side": "side \u2014 from the right",
-               "top": "top \u2014 from above"}
-VIEW_LABELS = {"front": ("x (m)   \u2190 performer's right", "z (m)"),
-               "side": ("y (m)   audience \u2192", ""), "top": ("x (m)", "y (m)   audience \u2193")}
-VIOLIN_POINTS = ("scroll", "nut", "bridge", "endpin")
-BOW_POINTS = ("frog", "tip")
-
-# violin geometry (full size; scaled by the file's own nut–bridge distance)
-STRING_LENGTH_M = 0.328  # nut → bridge
-BODY_LENGTH_M = 0.356  # endpin end of the body → neck end: the last row of BODY_HALF_WIDTH_M
-MIN_TOP_OFFSET_M = 0.003  # bridge must stand this far off the endpin–nut line to give the top's plane
-# body outline: (distance from the bottom of the body, half width), metres
-BODY_HALF_WIDTH_M = np.array([
-    (0.000, 0.000), (0.004, 0.040), (0.015, 0.068), (0.035, 0.090), (0.065, 0.101), (0.095, 0.102),
-    (0.125, 0.094), (0.145, 0.082), (0.152, 0.070), (0.165, 0.058), (0.185, 0.055), (0.205, 0.060),
-    (0.218, 0.072), (0.225, 0.079), (0.250, 0.082), (0.280, 0.083), (0.305, 0.078), (0.328, 0.064),
-    (0.345, 0.042), (0.353, 0.020), (0.356, 0.000),
-])
-assert BODY_HALF_WIDTH_M[-1, 0] == BODY_LENGTH_M
-
-REQUIRED_KEYS = ("audio", "sr", "fps", "mel", "labels", "joints", "parents", "performer", "source")
-EXTENSIONS = (".png", ".gif", ".mp4")
-ORDINALS = {1: "st", 2: "nd", 3: "rd"}
-
-
-class PreviewError(ValueError):
-    """A file, option or frame the preview cannot draw; the message says what was expected."""
-
-
-# --------------------------------------------------------------------------- data
-@dataclass
-class Clip:
-    """A dataset file in memory, validated. Shapes as in the module docstring; T frames."""
-
-    path: Path
-    audio: np.ndarray  # (N,) float32
-    sr: int
-    fps: int
-    mel: np.ndarray  # (T, M) float32
-    labels: np.ndarray  # (T, 4) int8
-    joints: np.ndarray  # (T, 75, 3) float32, metres
-    parents: np.ndarray  # (75,) int64
-    performer: str
-    source: str
-    name: str
-    violin: np.ndarray | None  # (T, 4, 3) float32 or None
-    bow: np.ndarray | None  # (T, 2, 3) float32 or None
-    instrument_estimated: bool = False  # violin and bow estimated from the joints (the file had neither)
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.labels.shape[0])
-
-    @property
-    def duration(self) -> float:
-        """Seconds covered by the frames: T / fps."""
-        return self.n_frames / self.fps
-
-    def frame_time(self, frame: int) -> float:
-        """Time of frame ``frame`` in seconds: (frame + 1) / fps."""
-        return (frame + 1) / self.fps
-
-
-def _scalar(z, key: str, path: Path, kind: type):
-    a = z[key]
-    if a.shape != () and a.size != 1:
-        raise PreviewError(f"{path}: '{key}' must be a scalar, got shape {a.shape}")
-    v = a.reshape(()).item()
-    if kind is int:
-        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or int(v) <= 0:
-            raise PreviewError(f"{path}: '{key}' must be a positive integer, got {v!r}")
-        return int(v)
-    return v.decode("utf-8", errors="replace") if isinstance(v, bytes) else str(v)
-
-
-def _array(z, key: str, path: Path, shape: tuple[int | None, ...], what: str) -> np.ndarray:
-    a = np.asarray(z[key])
-    ok = a.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, a.shape, strict=True))
-    if not ok:
-        want = "(" + ", ".join("T" if s is None else str(s) for s in shape) + ")"
-        raise PreviewError(f"{path}: '{key}' must be {what} of shape {want}, got {a.shape}")
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise PreviewError(f"{path}: '{key}' must be numeric, got dtype {a.dtype}")
-    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
-        bad = int(np.argwhere(~np.isfinite(a))[0][0])
-        raise PreviewError(f"{path}: '{key}' has NaN or infinite values (first at index {bad})")
-    return a
-
-
-def load_clip(path: str | Path) -> Clip:
-    """Read and validate a dataset ``.npz``.
-
-    Raises :class:`PreviewError` for a missing file, a file that is not an npz, missing keys
-    (all named), shapes that disagree (T must be the same for every per-frame key), label codes
-    outside DESIGN.md §4, non-finite coordinates, or audio whose length does not match T / fps.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise PreviewError(f"{path}: no such file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise PreviewError(f"{path}: not a readable .npz archive ({e})") from e
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise PreviewError(f"{path}: expected an .npz archive of named arrays, got a single .npy array")
-    with z:
-        missing = [k for k in REQUIRED_KEYS if k not in z.files]
-        if missing:
-            raise PreviewError(f"{path}: not a dataset file: missing keys {', '.join(missing)} "
-                               f"(expected {', '.join(REQUIRED_KEYS)})")
-        try:
-            return _validate(z, path)
-        except PreviewError:
-            raise
-        except (ValueError, OSError, zipfile.BadZipFile) as e:  # object arrays need pickle; a corrupt member
-            raise PreviewError(f"{path}: cannot read ({e})") from e
-
-
-def _validate(z, path: Path) -> Clip:
-    sr = _scalar(z, "sr", path, int)
-    fps = _scalar(z, "fps", path, int)
-    audio = _array(z, "audio", path, (None,), "mono audio")
-    if not np.issubdtype(audio.dtype, np.floating):
-        raise PreviewError(f"{path}: 'audio' must be float samples in [-1, 1], got dtype {audio.dtype}")
-    labels = _array(z, "labels", path, (None, len(L.HEADS)), "label codes (bow, string, finger, position)")
-    try:
-        labels = L.check_labels(labels)
-    except L.LabelError as e:
-        raise PreviewError(f"{path}: 'labels': {e}") from e
-    n = labels.shape[0]
-    if n == 0:
-        raise PreviewError(f"{path}: the file has no frames")
-    mel = _array(z, "mel", path, (n, None), "log-mel frames (same T as labels)")
-    joints = _array(z, "joints", path, (n, S.N_JOINTS, 3), "joint positions in metres (same T as labels)")
-    parents = _array(z, "parents", path, (S.N_JOINTS,), "parent indices")
-    if not np.issubdtype(parents.dtype, np.integer):
-        raise PreviewError(f"{path}: 'parents' must be integers, got dtype {parents.dtype}")
-    if parents.min() < -1 or parents.max() >= S.N_JOINTS or np.any(parents == np.arange(S.N_JOINTS)):
-        raise PreviewError(f"{path}: 'parents' must be -1 (root) or another joint's index 0..74")
-    opt: dict[str, np.ndarray | None] = {}
-    for key, pts, what in (("violin", VIOLIN_POINTS, "violin points"), ("bow", BOW_POINTS, "bow points")):
-        if key in z.files:
-            desc = f"{what} ({', '.join(pts)}) in metres (same T as labels)"
-            opt[key] = _array(z, key, path, (n, len(pts), 3), desc).astype(np.float32)
-        else:
-            opt[key] = None
-    estimated = opt["violin"] is None and opt["bow"] is None
-    if estimated:  # a streamed pose (syncviolin listen): draw the violin and bow the viewer draws
-        from offline_train.dataset.violinist.instrument import estimate_from_joints
-
-        opt["violin"], opt["bow"] = estimate_from_joints(joints)
-    audio_s, frames_s = len(audio) / sr, n / fps
-    if abs(audio_s - frames_s) > AUDIO_TOLERANCE_FRAMES / fps:
-        raise PreviewError(f"{path}: audio lasts {audio_s:.3f} s ({len(audio)} samples at {sr} Hz) but the "
-                           f"{n} frames at {fps} fps last {frames_s:.3f} s")
-    name = _scalar(z, "name", path, str) if "name" in z.files else path.stem
-    return Clip(path=path, audio=audio.astype(np.float32, copy=False), sr=sr, fps=fps,
-                mel=mel.astype(np.float32, copy=False), labels=labels,
-                joints=joints.astype(np.float32, copy=False), parents=parents.astype(np.int64),
-                performer=_scalar(z, "performer", path, str), source=_scalar(z, "source", path, str),
-                name=name, violin=opt["violin"], bow=opt["bow"], instrument_estimated=estimated)
-
-
-# --------------------------------------------------------------------------- frame selection
-def default_frame(clip: Clip) -> int:
-    """Middle frame of the first run of frames with a bow label up or down (else the middle frame)."""
-    bowed = clip.labels[:, 0] != L.NONE["bow"]
-    if not bowed.any():
-        return clip.n_frames // 2
-    first = int(np.argmax(bowed))
-    rest = np.flatnonzero(~bowed[first:])
-    last = first + int(rest[0]) if rest.size else clip.n_frames  # one past the run
-    return (first + last - 1) // 2
-
-
-def frame_at(clip: Clip, seconds: float) -> int:
-    """The frame shown at time ``seconds`` (nearest pose time (t + 1) / fps), clamped to the file.
-
-    Raises :class:`PreviewError` for a time outside [0, T / fps].
-    """
-    if not 0.0 <= seconds <= clip.duration:
-        raise PreviewError(f"{clip.path}: time {seconds} s is outside the file, 0 .. {clip.duration:.3f} s")
-    return int(np.clip(round(seconds * clip.fps) - 1, 0, clip.n_frames - 1))
-
-
-def check_frame(clip: Clip, frame: int) -> int:
-    """Return ``frame`` if 0 <= frame < T, else raise :class:`PreviewError`."""
-    if not 0 <= frame < clip.n_frames:
-        raise PreviewError(f"{clip.path}: frame {frame} is outside the file, 0 .. {clip.n_frames - 1}")
-    return int(frame)
-
-
-def clip_range(clip: Clip, start: float, duration: float) -> tuple[float, float]:
-    """Validate a time range and clamp its end to the file: returns (start, end) in seconds."""
-    if not duration > 0:
-        raise PreviewError(f"duration must be positive seconds, got {duration}")
-    if not 0.0 <= start < clip.duration:
-        raise PreviewError(f"{clip.path}: start {start} s is outside the file, 0 .. {clip.duration:.3f} s")
-    return float(start), float(min(start + duration, clip.duration))
-
-
-def output_frames(clip: Clip, start: float, end: float, out_fps: float) -> np.ndarray:
-    """Data frame shown in each output frame k (presented at start + k / out_fps): (K,) int64."""
-    k = max(1, round((end - start) * out_fps))
-    tau = start + np.arange(k) / out_fps
-    return np.clip(np.round(tau * clip.fps).astype(np.int64) - 1, 0, clip.n_frames - 1)
-
-
-def strip_window(clip: Clip, t: float, start: float | None = None, end: float | None = None
-                 ) -> tuple[float, float]:
-    """Time span (s) of the mel/label strip when the cursor is at ``t``.
-
-    A still (no ``start``/``end``): :data:`STRIP_WINDOW_S` centred on ``t``. A clip up to
-    :data:`SINGLE_PAGE_MAX_S` long: the clip itself. A longer clip: pages of
-    :data:`STRIP_WINDOW_S` that turn when the cursor nears the right edge; a page is a function of
-    ``t`` alone, so frames can be drawn in any order. Always inside [0, T / fps].
-    """
-    total = clip.duration
-    width = min(STRIP_WINDOW_S, total)
-    if start is None or end is None:
-        w0 = t - width / 2
-    elif end - start <= SINGLE_PAGE_MAX_S:
-        return start, max(end, start + 1.0 / clip.fps)
-    else:
-        step = width - 2 * PAGE_LEAD_S
-        page = int(max(0.0, t - start) // step)
-        w0 = start + page * step - PAGE_LEAD_S
-    w0 = float(np.clip(w0, 0.0, total - width))
-    return w0, w0 + width
-
-
-# --------------------------------------------------------------------------- geometry
-def part_of_joint() -> np.ndarray:
-    """(75,) index into the keys of :data:`BONE_COLOURS` for each joint (DESIGN.md §5 ranges)."""
-    out = np.empty(S.N_JOINTS, dtype=np.int64)
-    for i, (lo, hi) in enumerate(PART_RANGES.values()):
-        out[lo:hi] = i
-    return out
-
-
-def violin_outline(violin: np.ndarray) -> np.ndarray:
-    """Body outline of the violin in 3D for every frame.
-
-    violin: (T, 4, 3) metres, points scroll, nut, bridge, endpin. The long axis runs from the
-    endpin to the nut; the top's plane is the one holding the long axis and the bridge (which
-    stands off the top), or, if the bridge lies on that line, the long axis and the vertical.
-    The outline is a full-size body scaled by the file's nut–bridge length / 0.328 m.
-    Returns (T, P, 3) float32, a closed polygon of P points.
-    """
-    v = np.asarray(violin, dtype=np.float64)
-    nut, bridge, endpin = v[:, 1], v[:, 2], v[:, 3]
-    axis = nut - endpin
-    axis /= np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
-    off = bridge - endpin
-    normal = off - np.sum(off * axis, axis=-1, keepdims=True) * axis
-    weak = np.linalg.norm(normal, axis=-1) < MIN_TOP_OFFSET_M
-    up = np.array([0.0, 0.0, 1.0])
-    vert = up - np.sum(up * axis, axis=-1, keepdims=True) * axis
-    normal[weak] = vert[weak]
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
-    side = np.cross(axis, normal)  # (T, 3) across the body
-    scale = np.linalg.norm(nut - bridge, axis=-1) / STRING_LENGTH_M  # (T,)
-    prof = BODY_HALF_WIDTH_M
-    s = np.concatenate([prof[:, 0], prof[::-1, 0]])  # up one side, down the other
-    w = np.concatenate([prof[:, 1], -prof[::-1, 1]])
-    pts = (endpin[:, None, :] + scale[:, None, None] * (s[None, :, None] * axis[:, None, :]
-                                                        + w[None, :, None] * side[:, None, :]))
-    return pts.astype(np.float32)
-
-
-def stroke_arrows(bow: np.ndarray, bow_codes: np.ndarray, length: float = BOW_ARROW_M) -> np.ndarray:
-    """Arrow (tail at the frog, head) showing which way the bow travels, per frame.
-
-    bow: (T, 2, 3) metres, frog and tip; bow_codes: (T,) codes (models/labels.py). On a down-bow
-    the hand pulls the bow away from the string, so it travels towards its frog end (tip → frog);
-    on an up-bow towards its tip. Returns (T, 2, 3) float64 metres, tail and head; NaN where the
-    bow label is none.
-    """
-    b = np.asarray(bow, dtype=np.float64)
-    frog, tip = b[:, 0], b[:, 1]
-    along = tip - frog
-    along /= np.maximum(np.linalg.norm(along, axis=-1, keepdims=True), 1e-9)
-    sign = np.select([bow_codes == L.UP, bow_codes == L.DOWN], [1.0, -1.0], np.nan)
-    return np.stack([frog, frog + (sign * length)[:, None] * along], axis=1)
-
-
-def scene_limits(clip: Clip) -> tuple[np.ndarray, np.ndarray]:
-    """Axis limits over all frames of joints, violin (with its outline) and bow: (lo, hi) (3,) metres.
-
-    The floor (z = 0) is always inside; a margin of :data:`MARGIN_M` on every side.
-    """
-    clouds = [clip.joints.reshape(-1, 3)]
-    if clip.violin is not None:
-        clouds += [clip.violin.reshape(-1, 3), violin_outline(clip.violin).reshape(-1, 3)]
-    if clip.bow is not None:
-        clouds.append(clip.bow.reshape(-1, 3))
-    pts = np.concatenate(clouds)
-    lo, hi = pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64)
-    lo[2] = min(lo[2], 0.0)
-    lo, hi = lo - MARGIN_M, hi + MARGIN_M
-    short = hi - lo < MIN_SPAN_M
-    mid = (lo + hi) / 2
-    lo[short], hi[short] = mid[short] - MIN_SPAN_M / 2, mid[short] + MIN_SPAN_M / 2
-    return lo, hi
-
-
-def panel_layout(lo: np.ndarray, hi: np.ndarray) -> dict[str, tuple[float, float, float, float]]:
-    """Place the views at equal aspect: {view: (left, top, width, height)} in inches from the top left.
-
-    lo, hi: (3,) axis limits in metres. Front and side share one scale (their heights are the
-    z span); the top view gets the largest scale that fits the panel height and the width left
-    before the readout column.
-    """
-    span = np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)
-    room = FIG_W_IN - PANEL_LEFT_IN - READOUT_W_IN - STRIP_RIGHT_IN - len(VIEWS) * PANEL_GAP_IN
-    scale = min(PANEL_H_IN / span[2], 0.7 * room / (span[0] + span[1]))  # inches per metre
-    out, left = {}, PANEL_LEFT_IN
-    for view in ("front", "side"):
-        h, v = VIEWS[view]
-        top = PANEL_TOP_IN + (PANEL_H_IN - span[v] * scale) / 2
-        out[view] = (left, top, span[h] * scale, span[v] * scale)
-        left += span[h] * scale + PANEL_GAP_IN
-    h, v = VIEWS["top"]
-    top_scale = min(PANEL_H_IN / span[v], (room - (span[0] + span[1]) * scale) / span[h])
-    out["top"] = (left, PANEL_TOP_IN + (PANEL_H_IN - span[v] * top_scale) / 2, span[h] * top_scale,
-                  span[v] * top_scale)
-    return out
-
-
-def _slaney_mel(hz: np.ndarray) -> np.ndarray:
-    """Hz → Slaney mel (librosa's default scale): linear below 1 kHz, logarithmic above."""
-    hz = np.asarray(hz, dtype=np.float64)
-    lin = hz / (200.0 / 3)
-    log = 15.0 + np.log(np.maximum(hz, 1e-9) / 1000.0) / (np.log(6.4) / 27.0)
-    return np.where(hz < 1000.0, lin, log)
-
-
-def mel_bin_of(hz: Sequence[float], n_mels: int = N_MELS, fmin: float = FMIN, fmax: float = FMAX
-               ) -> np.ndarray:
-    """Fractional mel-bin index (0 .. n_mels - 1) of each frequency in Hz, for axis ticks."""
-    m0, m1 = _slaney_mel(np.array([fmin, fmax]))
-    step = (m1 - m0) / (n_mels + 1)  # the filterbank's n_mels + 2 edge points
-    return (_slaney_mel(np.asarray(hz)) - m0) / step - 1.0
-
-
-def _hex_rgb(colour: str) -> np.ndarray:
-    c = colour.lstrip("#")
-    return np.array([int(c[i:i + 2], 16) for i in (0, 2, 4)], dtype=np.float32) / 255.0
-
-
-def _ordinal(n: int) -> str:
-    return f"{n}{'th' if 10 <= n % 100 <= 20 else ORDINALS.get(n % 10, 'th')}"
-
-
-def readout_values(codes: np.ndarray) -> dict[str, str]:
-    """One frame's (4,) codes → display strings, e.g. {"bow": "↓ down", "finger": "1 index", ...}."""
-    nm = L.names(codes)
-    out = {"bow": {"up": "\u2191 up", "down": "\u2193 down"}.get(nm["bow"], "\u2013 none"),
-           "string": nm["string"] if nm["string"] != "none" else "\u2013 none"}
-    f = int(codes[2])
-    out["finger"] = f"{f} {L.CLASSES['finger'][f]}" if f != L.NONE["finger"] else "\u2013 none"  # 0 = open
-    p = int(codes[3])
-    out["position"] = _ordinal(p + 1) if p != L.NONE["position"] else "\u2013 none"
-    return out
-
-
-RUN_NAMES = {"bow": ("\u2191", "\u2193"), "string": ("E", "A", "D", "G"),
-             "finger": ("0", "1", "2", "3", "4"), "position": tuple(str(i) for i in range(1, 13))}
-
-
-# --------------------------------------------------------------------------- the figure
-class PreviewFigure:
-    """One matplotlib figure reused for every frame of a clip.
-
-    Static parts (axes, ticks, legend, the strip page) are drawn once into a cached background;
-    each :meth:`render` updates the animated artists (bones, joints, violin, bow, readout,
-    cursor) with ``set_segments`` / ``set_offsets`` / ``set_data`` and blits them.
-    ``scale`` multiplies the resolution (1.0 → 1280 × 720 px).
-    """
-
-    def __init__(self, clip: Clip, scale: float = 1.0) -> None:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # Agg, whatever pyplot's backend
-        from matplotlib.figure import Figure
-
-        if not scale > 0:
-            raise PreviewError(f"scale must be positive, got {scale}")
-        self.clip = clip
-        self.fig = Figure(figsize=(FIG_W_IN, FIG_H_IN), dpi=BASE_DPI * scale, facecolor="white")
-        self.canvas = FigureCanvasAgg(self.fig)
-        self._anim: list = []
-        self._window: tuple[float, float] | None = None
-        self._run_texts: list = []
-        self._background = None
-        self._part = part_of_joint()
-        bones = np.array([(int(p), j) for j, p in enumerate(clip.parents) if p >= 0], dtype=np.int64)
-        self._bones = {name: bones[self._part[bones[:, 1]] == i] for i, name in enumerate(BONE_COLOURS)}
-        self._outline = violin_outline(clip.violin) if clip.violin is not None else None
-        self._arrows = stroke_arrows(clip.bow, clip.labels[:, 0]) if clip.bow is not None else None
-        self._lo, self._hi = scene_limits(clip)
-        self._build_panels()
-        self._build_readout()
-        self._build_strip()
-        self._fit_title()
-
-    def _fit_title(self) -> None:
-        """Title "name — performer · source"; a long name is shortened with an ellipsis to fit the width."""
-        clip = self.clip
-        tail = f"  \u2014  performer {clip.performer}  \u00b7  source {clip.source}"
-        if clip.instrument_estimated:
-            tail += "  \u00b7  violin and bow estimated from the joints"
-        title = self.fig.suptitle(clip.name + tail, x=PANEL_LEFT_IN / FIG_W_IN, y=1 - 0.12 / FIG_H_IN,
-                                  ha="left", va="top", fontsize=14, fontweight="bold")
-        self.title = title
-        renderer = self.canvas.get_renderer()
-        room = self.fig.bbox.width * (1 - (PANEL_LEFT_IN + STRIP_RIGHT_IN) / FIG_W_IN)
-        name = clip.name
-        while title.get_window_extent(renderer).width > room and len(name) > 1:
-            name = name[: max(1, int(len(name) * 0.9))]
-            title.set_text(name.rstrip() + "\u2026" + tail)
-
-    # ---- construction
-    def _fx(self, inches: float) -> float:
-        return inches / FIG_W_IN
-
-    def _fy(self, inches_from_top: float) -> float:
-        return 1 - inches_from_top / FIG_H_IN
-
-    def _anim_add(self, artist):
-        artist.set_animated(True)
-        self._anim.append(artist)
-        return artist
-
-    def _build_panels(self) -> None:
-        from matplotlib.collections import LineCollection
-        from matplotlib.patches import Polygon
-
-        self.axes: dict[str, Any] = {}  # view → matplotlib Axes
-        self._art: dict[str, dict] = {}
-        for view, (left, top, width, height) in panel_layout(self._lo, self._hi).items():
-            h, v = VIEWS[view]
-            box = (self._fx(left), self._fy(top + height), self._fx(width), height / FIG_H_IN)
-            ax = self.fig.add_axes(box)
-            flip_h, flip_v = VIEW_FLIP[view]
-            ax.set_xlim((self._hi[h], self._lo[h]) if flip_h else (self._lo[h], self._hi[h]))
-            ax.set_ylim((self._hi[v], self._lo[v]) if flip_v else (self._lo[v], self._hi[v]))
-            ax.set_aspect("equal", adjustable="box")
-            ax.set_title(VIEW_TITLES[view], fontsize=10, loc="left")
-            ax.set_xlabel(VIEW_LABELS[view][0], fontsize=8, labelpad=2)
-            ax.set_ylabel(VIEW_LABELS[view][1], fontsize=8, labelpad=2)
-            ax.tick_params(labelsize=7, pad=2)
-            ax.grid(True, color="#eeeeee", linewidth=0.6)
-            ax.set_axisbelow(True)
-            if v == 2:
-                ax.axhline(0.0, color="#999999", linewidth=1.0)  # the floor
-            self._panel_right_in = left + width
-            art: dict = {}
-            if self._outline is not None:
-                art["body"] = self._anim_add(Polygon(np.zeros((3, 2)), closed=True, facecolor=VIOLIN_FILL,
-                                                     edgecolor=VIOLIN_EDGE, linewidth=1.0, zorder=2))
-                ax.add_patch(art["body"])
-                (art["violin"],) = ax.plot([], [], color=VIOLIN_LINE, linewidth=1.8, zorder=3,
-                                           solid_capstyle="round")
-                self._anim_add(art["violin"])
-                (art["bridge"],) = ax.plot([], [], "s", color=VIOLIN_LINE, markersize=3.0, zorder=3)
-                self._anim_add(art["bridge"])
-            for name, colour in BONE_COLOURS.items():
-                lc = LineCollection([], colors=colour, linewidths=BONE_WIDTH_PT[name], zorder=4,
-                                    capstyle="round")
-                art[f"bones_{name}"] = self._anim_add(lc)
-                ax.add_collection(lc)
-            cols = np.array([_hex_rgb(c) for c in BONE_COLOURS.values()])[self._part]
-            sizes = np.array([JOINT_SIZE_PT2[n] for n in BONE_COLOURS])[self._part]
-            art["joints"] = self._anim_add(ax.scatter(np.zeros(S.N_JOINTS), np.zeros(S.N_JOINTS), s=sizes,
-                                                      c=cols * 0.7, linewidths=0, zorder=5))
-            if self.clip.bow is not None:
-                (art["bow"],) = ax.plot([], [], color=BOW_COLOUR, linewidth=1.6, zorder=6,
-                                        solid_capstyle="round")
-                self._anim_add(art["bow"])
-                (art["frog"],) = ax.plot([], [], "s", color=BOW_COLOUR, markersize=4.0, zorder=6)
-                self._anim_add(art["frog"])
-                art["arrow"] = self._anim_add(ax.annotate(
-                    "", xy=(0, 0), xytext=(0, 0), zorder=7,
-                    arrowprops={"arrowstyle": "-|>,head_length=0.5,head_width=0.3", "color": BOW_ARROW_COLOUR,
-                                "linewidth": 2.0, "shrinkA": 0, "shrinkB": 0}))
-            self.axes[view] = ax
-            self._art[view] = art
-
-    def _build_readout(self) -> None:
-        from matplotlib.lines import Line2D
-        from matplotlib.patches import Rectangle
-
-        x0 = self._panel_right_in + PANEL_GAP_IN
-        ax = self.fig.add_axes((self._fx(x0), self._fy(PANEL_TOP_IN + PANEL_H_IN),
-                                self._fx(FIG_W_IN - x0 - STRIP_RIGHT_IN), PANEL_H_IN / FIG_H_IN))
-        ax.set_axis_off()
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1)
-        self._time_text = self._anim_add(ax.text(0.0, 0.97, "", fontsize=12, fontweight="bold", va="top"))
-        self._frame_text = self._anim_add(ax.text(0.0, 0.89, "", fontsize=8.5, color="#555555", va="top"))
-        self._values: dict[str, Any] = {}  # head → Text
-        self._swatches: dict[str, Any] = {}  # head → Rectangle
-        for i, head in enumerate(L.HEADS):
-            y = 0.75 - i * 0.105
-            ax.text(0.0, y, head, fontsize=11, color="#444444", va="center")
-            sw = Rectangle((0.36, y - 0.035), 0.06, 0.07, facecolor=NONE_COLOUR, edgecolor="#777777",
-                           linewidth=0.6)
-            ax.add_patch(sw)
-            self._swatches[head] = self._anim_add(sw)
-            self._values[head] = self._anim_add(ax.text(0.46, y, "", fontsize=13 if head == "bow" else 12,
-                                                        fontweight="bold", va="center"))
-        handles = [Line2D([], [], color=c, linewidth=BONE_WIDTH_PT[n]) for n, c in BONE_COLOURS.items()]
-        names = [PART_LABELS[n] for n in BONE_COLOURS]
-        if self.clip.violin is not None:
-            handles.append(Line2D([], [], color=VIOLIN_EDGE, linewidth=3.0))
-            names.append("violin")
-        if self.clip.bow is not None:
-            handles += [Line2D([], [], color=BOW_COLOUR),
-                        Line2D([], [], color=BOW_ARROW_COLOUR, marker=">", linewidth=1.5)]
-            names += ["bow (frog \u25aa \u2192 tip)", "bow stroke direction"]
-        missing = [k for k, a in (("violin", self.clip.violin), ("bow", self.clip.bow)) if a is None]
-        self.caption = None
-        if missing:  # say so rather than guess where the instrument is
-            self.caption = ax.text(0.0, 0.33, f"no {' or '.join(missing)} points in this file",
-                                   fontsize=9, color="#a00000", style="italic", va="center")
-        ax.legend(handles, names, loc="lower left", bbox_to_anchor=(0.0, -0.02), fontsize=7.5, ncol=2,
-                  frameon=False, handlelength=1.6, columnspacing=1.0)
-        self.readout = ax
-
-    def _build_strip(self) -> None:
-        clip = self.clip
-        w = FIG_W_IN - STRIP_LEFT_IN - STRIP_RIGHT_IN
-        y_tl = STRIP_BOTTOM_IN / FIG_H_IN
-        y_mel = (STRIP_BOTTOM_IN + TIMELINE_H_IN + STRIP_GAP_IN) / FIG_H_IN
-        self.mel_ax = self.fig.add_axes((self._fx(STRIP_LEFT_IN), y_mel, self._fx(w), MEL_H_IN / FIG_H_IN))
-        self.tl_ax = self.fig.add_axes((self._fx(STRIP_LEFT_IN), y_tl, self._fx(w), TIMELINE_H_IN / FIG_H_IN),
-                                       sharex=self.mel_ax)
-        lo, hi = np.percentile(clip.mel, MEL_PERCENTILES)
-        n_mels = clip.mel.shape[1]
-        self._mel_img = self.mel_ax.imshow(np.zeros((n_mels, 2)), origin="lower", aspect="auto", cmap="magma",
-                                           vmin=lo, vmax=max(hi, lo + 1e-6), interpolation="nearest",
-                                           extent=(0, 1, -0.5, n_mels - 0.5))
-        if n_mels == N_MELS:
-            bins = mel_bin_of(MEL_TICKS_HZ)
-            self.mel_ax.set_yticks(bins, [f"{f / 1000:g}k" if f >= 1000 else f"{f}" for f in MEL_TICKS_HZ])
-            self.mel_ax.set_ylabel("Hz", fontsize=8)
-        else:
-            self.mel_ax.set_ylabel("mel bin", fontsize=8)
-        self.mel_ax.tick_params(labelsize=7, labelbottom=False)
-        self._palette = {h: np.array([_hex_rgb(c) for c in CLASS_COLOURS[h]]) for h in L.HEADS}
-        self._tl_img = self.tl_ax.imshow(np.zeros((len(L.HEADS), 2, 3)), aspect="auto",
-                                         interpolation="nearest", extent=(0, 1, len(L.HEADS), 0))
-        self.tl_ax.set_ylim(len(L.HEADS), 0)
-        self.tl_ax.set_yticks(np.arange(len(L.HEADS)) + 0.5, list(L.HEADS))
-        self.tl_ax.tick_params(labelsize=7.5, length=0, axis="y")
-        self.tl_ax.tick_params(labelsize=7, axis="x")
-        self.tl_ax.set_xlabel("time (s)", fontsize=8)
-        for y in range(1, len(L.HEADS)):
-            self.tl_ax.axhline(y, color="white", linewidth=1.0)
-        self._cursors = [self._anim_add(ax.axvline(0.0, color=c, linewidth=1.4))
-                         for ax, c in ((self.mel_ax, "#00e5ff"), (self.tl_ax, "black"))]
-
-    # ---- per page
-    def set_window(self, w0: float, w1: float) -> None:
-        """Show the strip over [w0, w1] seconds; redraws the cached background if it changed."""
-        if self._window == (w0, w1) and self._background is not None:
-            return
-        clip = self.clip
-        a = int(np.clip(np.floor(w0 * clip.fps), 0, clip.n_frames - 1))
-        b = int(np.clip(np.ceil(w1 * clip.fps), a + 1, clip.n_frames))
-        ext = (a / clip.fps, b / clip.fps)
-        self._mel_img.set_data(clip.mel[a:b].T)
-        self._mel_img.set_extent((ext[0], ext[1], -0.5, clip.mel.shape[1] - 0.5))
-        rgb = np.stack([self._palette[h][clip.labels[a:b, i]] for i, h in enumerate(L.HEADS)])  # (4, n, 3)
-        self._tl_img.set_data(rgb)
-        self._tl_img.set_extent((ext[0], ext[1], len(L.HEADS), 0))
-        self.mel_ax.set_xlim(w0, w1)
-        self._label_runs(a, b, w0, w1, rgb)
-        self._window = (w0, w1)
-        self.canvas.draw()
-        self._background = self.canvas.copy_from_bbox(self.fig.bbox)
-
-    def _label_runs(self, a: int, b: int, w0: float, w1: float, rgb: np.ndarray) -> None:
-        for t in self._run_texts:
-            t.remove()
-        self._run_texts = []
-        fps = self.clip.fps
-        px_per_s = self.tl_ax.get_window_extent().width / max(w1 - w0, 1e-9)
-        for i, head in enumerate(L.HEADS):
-            codes = self.clip.labels[a:b, i]
-            edges = np.concatenate([[0], np.flatnonzero(np.diff(codes)) + 1, [len(codes)]])
-            for s, e in zip(edges[:-1], edges[1:], strict=True):
-                c = int(codes[s])
-                t0, t1 = max((a + s) / fps, w0), min((a + e) / fps, w1)
-                if c == L.NONE[head] or (t1 - t0) * px_per_s < RUN_LABEL_MIN_PX:
-                    continue
-                lum = float(rgb[i, s] @ LUMA)
-                n_names = max(1, int((t1 - t0) // RUN_LABEL_EVERY_S))
-                for k in range(n_names):
-                    x = t0 + (k + 0.5) * (t1 - t0) / n_names
-                    self._run_texts.append(self.tl_ax.text(x, i + 0.5, RUN_NAMES[head][c], fontsize=6.5,
-                                                           ha="center", va="center", clip_on=True,
-                                                           color="black" if lum > 0.55 else "white"))
-
-    # ---- per frame
-    def render(self, frame: int, window: tuple[float, float]) -> np.ndarray:
-        """Draw frame ``frame`` with the strip over ``window`` (s): returns (H, W, 3) uint8 RGB."""
-        clip = self.clip
-        self.set_window(*window)
-        pose = clip.joints[frame]  # (75, 3)
-        codes = clip.labels[frame]
-        for view, (h, v) in VIEWS.items():
-            art = self._art[view]
-            p2 = pose[:, (h, v)]
-            for name, bones in self._bones.items():
-                art[f"bones_{name}"].set_segments(np.stack([p2[bones[:, 0]], p2[bones[:, 1]]], axis=1))
-            art["joints"].set_offsets(p2)
-            if self._outline is not None and clip.violin is not None:
-                vl = clip.violin[frame][:, (h, v)]  # scroll, nut, bridge, endpin
-                art["body"].set_xy(self._outline[frame][:, (h, v)])
-                art["violin"].set_data(vl[::-1, 0], vl[::-1, 1])
-                art["bridge"].set_data(vl[2:3, 0], vl[2:3, 1])
-            if clip.bow is not None and self._arrows is not None:
-                frog, tip = clip.bow[frame][:, (h, v)]
-                art["bow"].set_data([frog[0], tip[0]], [frog[1], tip[1]])
-                art["frog"].set_data([frog[0]], [frog[1]])
-                tail, head = self._arrows[frame][:, (h, v)]
-                art["arrow"].xy = (float(head[0]), float(head[1]))
-                art["arrow"].set_position((float(tail[0]), float(tail[1])))
-                art["arrow"].set_visible(bool(np.all(np.isfinite(head))))
-        t = clip.frame_time(frame)
-        self._time_text.set_text(f"t = {t:7.3f} s")
-        self._frame_text.set_text(f"frame {frame} of {clip.n_frames}  \u00b7  {clip.fps} fps  \u00b7  "
-                                  f"{clip.duration:.1f} s")
-        for (head, text), code in zip(readout_values(codes).items(), codes, strict=True):
-            self._values[head].set_text(text)
-            self._swatches[head].set_facecolor(CLASS_COLOURS[head][int(code)])
-        for c in self._cursors:
-            c.set_xdata([t, t])
-        self.canvas.restore_region(self._background)
-        for artist in self._anim:
-            self.fig.draw_artist(artist)
-        buf = np.asarray(self.canvas.buffer_rgba())
-        return buf[..., :3].copy()
-
-    def panel_boxes(self) -> dict[str, tuple[int, int, int, int]]:
-        """Pixel boxes (x0, y0, x1, y1) of the panels in the rendered image (origin top left)."""
-        h = self.canvas.get_width_height()[1]
-        out = {}
-        for name, ax in (*self.axes.items(), ("readout", self.readout), ("mel", self.mel_ax),
-                         ("timeline", self.tl_ax)):
-            bb = ax.get_window_extent()
-            out[name] = (int(np.ceil(bb.x0)), int(np.ceil(h - bb.y1)), int(bb.x1), int(h - bb.y0))
-        return out
-
-    @property
-    def size(self) -> tuple[int, int]:
-        """(width, height) of a rendered frame in pixels."""
-        w, h = self.canvas.get_width_height()
-        return int(w), int(h)
-
-
-# --------------------------------------------------------------------------- writers
-@dataclass
-class RenderResult:
-    """What a writer produced: the file, frames written, and the time span drawn (s)."""
-
-    path: Path
-    n_frames: int
-    start: float
-    end: float
-
-
-def render_png(clip: Clip, out: str | Path, frame: int | None = None, scale: float = 1.0) -> RenderResult:
-    """Write one frame (default :func:`default_frame`) as a PNG of (1280 · scale) × (720 · scale) px."""
-    from PIL import Image
-
-    frame = default_frame(clip) if frame is None else check_frame(clip, frame)
-    fig = PreviewFigure(clip, scale)
-    t = clip.frame_time(frame)
-    img = fig.render(frame, strip_window(clip, t))
-    Image.fromarray(img).save(out, optimize=True)
-    return RenderResult(Path(out), 1, t, t)
-
-
-def _ffmpeg() -> str:
-    """Path of the ffmpeg binary that imageio-ffmpeg ships (or finds)."""
-    try:
-        import imageio_ffmpeg
-
-        return imageio_ffmpeg.get_ffmpeg_exe()
-    except (ImportError, RuntimeError) as e:
-        raise PreviewError(f"GIF and MP4 output need ffmpeg: pip install imageio-ffmpeg ({e})") from e
-
-
-def _frames(fig: PreviewFigure, clip: Clip, frames: np.ndarray, start: float, end: float, progress: bool,
-            what: str) -> Iterator[np.ndarray]:
-    from tqdm import tqdm
-
-    for f in tqdm(frames, desc=what, unit="frame", disable=not progress, leave=False):
-        t = clip.frame_time(int(f))
-        yield fig.render(int(f), strip_window(clip, t, start, end))
-
-
-def _even(img: np.ndarray) -> np.ndarray:
-    return img[: img.shape[0] // 2 * 2, : img.shape[1] // 2 * 2]
-
-
-def _pipe(cmd: list[str], frames: Iterator[np.ndarray], tmp: Path, out: Path) -> int:
-    """Run ``cmd`` (ffmpeg reading rawvideo on stdin, writing its last argument inside ``tmp``),
-    feed it RGB frames, then move its output to ``out``; returns the number of frames written.
-
-    ``out`` is only replaced once ffmpeg succeeded; a failure raises :class:`PreviewError` with the
-    end of ffmpeg's log.
-    """
-    n, log = 0, tmp / "ffmpeg.log"
-    with open(log, "wb") as err:
-        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=err)
-        stdin = proc.stdin
-        assert stdin is not None  # stdin=PIPE
-        try:
-            for img in frames:
-                stdin.write(np.ascontiguousarray(img).tobytes())
-                n += 1
-        except BrokenPipeError:
-            pass  # ffmpeg stopped reading: its exit status and log say why
-        finally:
-            with contextlib.suppress(BrokenPipeError):
-                stdin.close()
-            rc = proc.wait()
-    if rc != 0:
-        msg = log.read_text(errors="replace").strip().splitlines()[-5:]
-        raise PreviewError(f"ffmpeg failed writing {out} (exit {rc}): {' | '.join(msg)}")
-    shutil.move(cmd[-1], out)
-    return n
-
-
-def _raw_input(size: tuple[int, int], fps: float) -> list[str]:
-    return ["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{size[0]}x{size[1]}", "-r", f"{fps}",
-            "-i", "pipe:0"]
-
-
-def _clip_setup(clip: Clip, start: float, duration: float, fps: float, scale: float):
-    """Checked [start, end) s, the data frame of each output frame, and the figure of an animation."""
-    start, end = clip_range(clip, start, duration)
-    if not fps > 0:
-        raise PreviewError(f"fps must be positive, got {fps}")
-    return start, end, output_frames(clip, start, end, fps), PreviewFigure(clip, scale)
-
-
-def render_gif(clip: Clip, out: str | Path, start: float = 0.0, duration: float = DEFAULT_DURATION_S,
-               fps: float = DEFAULT_GIF_FPS, scale: float = GIF_SCALE, progress: bool = True) -> RenderResult:
-    """Write [start, start + duration) s (end clamped to the file) as a looping GIF at ``fps``.
-
-    One 255-colour palette (from a few frames of the clip) for all frames, unchanged pixels left
-    transparent between frames; a warning on stderr if the file exceeds ~8 MB.
-    """
-    from PIL import Image
-
-    start, end, frames, fig = _clip_setup(clip, start, duration, fps, scale)
-    out = Path(out)
-    with tempfile.TemporaryDirectory() as tmp:
-        samples = frames[np.linspace(0, len(frames) - 1, min(4, len(frames))).astype(int)]
-        sheet = np.concatenate(list(_frames(fig, clip, samples, start, end, False, "palette")), axis=0)
-        palette = Image.fromarray(sheet).quantize(GIF_COLOURS, method=Image.Quantize.MEDIANCUT,
-                                                  dither=Image.Dither.NONE)
-        pal = np.array(palette.getpalette() or [255, 255, 255], dtype=np.uint8).reshape(-1, 3)[:GIF_COLOURS]
-        rgba = np.zeros((GIF_COLOURS + 1, 4), dtype=np.uint8)  # the last entry stays transparent
-        rgba[:GIF_COLOURS, :3] = pal[np.minimum(np.arange(GIF_COLOURS), len(pal) - 1)]  # pad: repeat the last
-        rgba[:GIF_COLOURS, 3] = 255
-        pal_png = Path(tmp) / "palette.png"
-        Image.fromarray(rgba.reshape(16, 16, 4)).save(pal_png)  # ffmpeg reads a palette as 16 × 16 RGBA
-        w, h = fig.size
-        cmd = [_ffmpeg(), "-y", "-loglevel", "error", *_raw_input((w, h), fps), "-i", str(pal_png),
-               "-lavfi", "[0:v][1:v]paletteuse=dither=none:diff_mode=rectangle", "-loop", "0",
-               str(Path(tmp) / "out.gif")]
-        n = _pipe(cmd, _frames(fig, clip, frames, start, end, progress, "gif"), Path(tmp), out)
-    if out.stat().st_size > GIF_SIZE_WARN_BYTES:
-        print(f"warning: {out} is {out.stat().st_size / 2**20:.1f} MB; use a shorter --duration, lower --fps "
-              "or .mp4", file=sys.stderr)
-    return RenderResult(out, n, start, end)
-
-
-def render_mp4(clip: Clip, out: str | Path, start: float = 0.0, duration: float = DEFAULT_DURATION_S,
-               fps: float = DEFAULT_MP4_FPS, scale: float = 1.0, progress: bool = True) -> RenderResult:
-    """Write [start, start + duration) s as H.264 (yuv420p) with the same slice of audio as AAC.
-
-    Video frame k is presented at k / fps and shows the pose of that instant; the audio is
-    the file's samples from round(start · sr), zero-padded to the video's length.
-    """
-    import soundfile as sf
-
-    start, end, frames, fig = _clip_setup(clip, start, duration, fps, scale)
-    out = Path(out)
-    a = int(round(start * clip.sr))
-    n_samples = int(round(len(frames) / fps * clip.sr))
-    audio = np.zeros(n_samples, dtype=np.float32)
-    part = clip.audio[a : a + n_samples]
-    audio[: len(part)] = np.clip(part, -1.0, 1.0)
-    w, h = fig.size
-    with tempfile.TemporaryDirectory() as tmp:
-        wav = Path(tmp) / "audio.wav"
-        sf.write(wav, audio, clip.sr, subtype="PCM_16")
-        cmd = [_ffmpeg(), "-y", "-loglevel", "error", *_raw_input((w // 2 * 2, h // 2 * 2), fps),
-               "-i", str(wav), "-map", "0:v", "-map", "1:a", "-c:v", "libx264", "-preset", X264_PRESET,
-               "-crf", str(X264_CRF), "-pix_fmt", "yuv420p", "-c:a", "aac", "-b:a", AAC_BITRATE,
-               "-movflags", "+faststart",
-               str(Path(tmp) / "out.mp4")]
-        video = (_even(img) for img in _frames(fig, clip, frames, start, end, progress, "mp4"))
-        n = _pipe(cmd, video, Path(tmp), out)
-    return RenderResult(out, n, start, end)
-
-
-def render(npz: str | Path, out: str | Path, *, frame: int | None = None, time: float | None = None,
-           start: float | None = None, duration: float | None = None, fps: float | None = None,
-           scale: float | None = None, progress: bool = True) -> RenderResult:
-    """Load ``npz`` and write ``out`` by its extension (.png, .gif, .mp4); see the module docstring.
-
-    ``frame``/``time`` apply to .png only, ``start``/``duration``/``fps`` to .gif and .mp4 only.
-    """
-    out = Path(out)
-    ext = out.suffix.lower()
-    if ext not in EXTENSIONS:
-        raise PreviewError(f"{out}: unknown output type {ext or '(none)'!r}; "
-                           f"expected one of {', '.join(EXTENSIONS)}")
-    if not out.parent.is_dir():
-        raise PreviewError(f"{out}: folder {out.parent} does not exist")
-    if ext == ".png" and (start is not None or duration is not None or fps is not None):
-        raise PreviewError("--start, --duration and --fps apply to .gif and .mp4; "
-                           "a .png takes --frame or --time")
-    if ext != ".png" and (frame is not None or time is not None):
-        raise PreviewError("--frame and --time apply to .png; a .gif or .mp4 takes --start and --duration")
-    if frame is not None and time is not None:
-        raise PreviewError("give --frame or --time, not both")
-    clip = load_clip(npz)
-    if ext == ".png":
-        f = frame_at(clip, time) if time is not None else frame
-        return render_png(clip, out, f, scale or 1.0)
-    start = 0.0 if start is None else start
-    duration = DEFAULT_DURATION_S if duration is None else duration
-    if ext == ".gif":
-        return render_gif(clip, out, start, duration, fps=fps or DEFAULT_GIF_FPS, scale=scale or GIF_SCALE,
-                          progress=progress)
-    return render_mp4(clip, out, start, duration, fps=fps or DEFAULT_MP4_FPS, scale=scale or 1.0,
-                      progress=progress)
+from collections.abc import Sequence
+
+from realtime.preview.clip import (  # noqa: F401  (the preview's names, as before the drawing moved)
+    AUDIO_TOLERANCE_FRAMES,
+    BOW_POINTS,
+    PAGE_LEAD_S,
+    REQUIRED_KEYS,
+    SINGLE_PAGE_MAX_S,
+    STRIP_WINDOW_S,
+    VIOLIN_POINTS,
+    Clip,
+    PreviewError,
+    check_frame,
+    clip_range,
+    default_frame,
+    frame_at,
+    load_clip,
+    output_frames,
+    strip_window,
+)
+from realtime.preview.figure import (  # noqa: F401
+    BASE_DPI,
+    BODY_HALF_WIDTH_M,
+    BODY_LENGTH_M,
+    BONE_COLOURS,
+    BONE_WIDTH_PT,
+    BOW_ARROW_COLOUR,
+    BOW_ARROW_M,
+    BOW_COLOUR,
+    CLASS_COLOURS,
+    FIG_H_IN,
+    FIG_W_IN,
+    JOINT_SIZE_PT2,
+    LUMA,
+    MARGIN_M,
+    MEL_PERCENTILES,
+    MEL_TICKS_HZ,
+    MIN_SPAN_M,
+    MIN_TOP_OFFSET_M,
+    NONE_COLOUR,
+    PART_LABELS,
+    PART_RANGES,
+    RUN_LABEL_EVERY_S,
+    RUN_LABEL_MIN_PX,
+    RUN_NAMES,
+    STRING_LENGTH_M,
+    VIEW_FLIP,
+    VIEW_LABELS,
+    VIEW_TITLES,
+    VIEWS,
+    VIOLIN_EDGE,
+    VIOLIN_FILL,
+    VIOLIN_LINE,
+    PreviewFigure,
+    _hex_rgb,
+    mel_bin_of,
+    panel_layout,
+    part_of_joint,
+    readout_values,
+    scene_limits,
+    stroke_arrows,
+    violin_outline,
+)
+from realtime.preview.video import (  # noqa: F401
+    AAC_BITRATE,
+    DEFAULT_DURATION_S,
+    DEFAULT_GIF_FPS,
+    DEFAULT_MP4_FPS,
+    EXTENSIONS,
+    GIF_COLOURS,
+    GIF_SCALE,
+    GIF_SIZE_WARN_BYTES,
+    X264_CRF,
+    X264_PRESET,
+    RenderResult,
+    _ffmpeg,
+    render,
+    render_gif,
+    render_mp4,
+    render_png,
+)
 
 
 # --------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m offline_train.preview PIECE.npz --out FILE [options]``; returns the exit status."""
     p = argparse.ArgumentParser(prog="python -m offline_train.preview", description=__doc__.split("\n\n")[0])
-    p.add_argument("npz", help="dataset file written by the dataset builder")
+    p.add_argument("npz", help="dataset file written by the dataset builder, infer file or listen recording")
     p.add_argument("--out", required=True, help="output file: .png (one frame), .gif or .mp4 (with audio)")
     p.add_argument("--frame", type=int, help=".png: frame index (default: middle of the first bowed stretch)")
     p.add_argument("--time", type=float, help=".png: time in seconds instead of --frame")
@@ -993,11 +153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help=f"output frames per second (default .gif {DEFAULT_GIF_FPS}, .mp4 {DEFAULT_MP4_FPS})")
     p.add_argument("--scale", type=float,
                    help=f"resolution factor (1 = 1280x720 px; .gif default {GIF_SCALE})")
+    p.add_argument("--audio", help="the take's audio file (for an infer file without one, a listen "
+                                   "recording made without --audio)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     try:
         r = render(a.npz, a.out, frame=a.frame, time=a.time, start=a.start, duration=a.duration, fps=a.fps,
-                   scale=a.scale, progress=not a.quiet)
+                   scale=a.scale, progress=not a.quiet, audio=a.audio)
     except PreviewError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -18,6 +18,7 @@ from PIL import Image
 from models import labels as L
 from models import skeleton as S
 from offline_train import preview as P
+from realtime.preview import video as V
 
 FPS, SR = 60, 24_000
 DURATION_S = 3.0
@@ -365,7 +366,7 @@ def test_mp4_has_video_and_audio_of_the_clip_length(clip, tmp_path):
 
 
 def test_ffmpeg_failure_is_reported_and_leaves_no_file(clip, tmp_path, monkeypatch):
-    monkeypatch.setattr(P, "_ffmpeg", lambda: "false")  # exits 1 at once, reading nothing
+    monkeypatch.setattr(V, "_ffmpeg", lambda: "false")  # exits 1 at once, reading nothing
     out = tmp_path / "broken.mp4"
     with pytest.raises(P.PreviewError, match="ffmpeg failed writing"):
         P.render_mp4(clip, out, duration=0.5, fps=10, scale=0.3, progress=False)
