@@ -279,7 +279,7 @@ class PreviewFigure:
         """Title "name — performer · source"; a long name is shortened with an ellipsis to fit the width."""
         clip = self.clip
         if clip.kind == "infer":
-            tail = "  \u2014  estimated by syncviolin infer"
+            tail = "  \u2014  the engine\u2019s estimate from the sound"
         elif clip.kind == "listen":
             tail = "  \u2014  received over OSC (syncviolin listen)"
         else:

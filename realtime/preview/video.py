@@ -207,12 +207,11 @@ def _sound_input(clip: Clip, start: float, seconds: float, tmp: Path) -> list[st
         import soundfile as sf
 
         a = int(round(start * clip.sr))
-        n_samples = int(round(seconds * clip.sr))
-        audio = np.zeros(n_samples, dtype=np.float32)
-        part = clip.audio[a : a + n_samples]
-        audio[: len(part)] = np.clip(part, -1.0, 1.0)
+        b = min(a + int(round(seconds * clip.sr)), len(clip.audio))  # ffmpeg pads the rest (apad)
         wav = tmp / "audio.wav"
-        sf.write(wav, audio, clip.sr, subtype="PCM_16")
+        with sf.SoundFile(wav, "w", clip.sr, 1, subtype="PCM_16") as f:
+            for s in range(a, b, clip.sr):  # a second at a time: no copy of the whole slice
+                f.write(np.clip(clip.audio[s : min(s + clip.sr, b)], -1.0, 1.0))
         return ["-i", str(wav)]
     if clip.audio_file is not None:
         return ["-ss", f"{clip.offset_s + start:.6f}", "-t", f"{seconds:.6f}", "-i", str(clip.audio_file)]
