@@ -2,7 +2,9 @@
 
 Commands: ``run`` (live input), ``replay FILE`` (a file paced at wall-clock
 time, or ``--fast``), ``infer FILE --out PRED.npz`` (the same engine,
-unpaced, frames to a file), ``devices``, ``bench``. Errors found before
+unpaced, frames to a file), ``render TAKE --out VIDEO.mp4`` (a video of a take:
+an audio file through the engine as ``infer`` runs it, or an infer, listen or
+dataset npz), ``devices``, ``bench``. Errors found before
 streaming (a bad file, device, model or OSC target) print one clear message
 and exit with status 2; problems while streaming are counted and reported. An
 input device that fails or disappears is waited for and reconnected by ``run``
@@ -20,6 +22,7 @@ import logging.handlers
 import math
 import os
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +44,9 @@ from .signals import stop_on_signals
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
 DEFAULT_HTTP = "127.0.0.1:8765"
+RENDER_FPS = 30  # render's video frames per second
+PREVIEW_INSTALL = ("pip install 'syncviolinist-rt[preview]' "
+                   "(in a clone: .venv/bin/pip install -e '.[preview]')")
 LOG_MAX_BYTES = 10 * 2**20  # --log-file's default size before it rotates
 LOG_BACKUPS = 5  # … and how many rotated files are kept
 LOG_FILE_STATUS_S = 60.0  # s, a status line into --log-file this often (when stderr does not get them)
@@ -173,6 +179,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(p)
     _add_file_options(p)
     p.add_argument("--quiet", action="store_true")
+    p = sub.add_parser("render", help="a video of a take (audio file, or infer/listen/dataset .npz) → MP4")
+    p.add_argument("file", type=Path, metavar="TAKE",
+                   help="an audio file (run through the engine unpaced, as infer does) or an .npz that "
+                        "infer, listen or the dataset builder wrote")
+    p.add_argument("--out", type=Path, required=True, metavar="VIDEO.mp4")
+    p.add_argument("--audio", type=Path, default=None, metavar="FILE",
+                   help="the take's audio for an .npz (default: the sound in the file, or the audio file an "
+                        "infer file names)")
+    _add_model(p)
+    _add_file_options(p)
+    p.add_argument("--fps", type=float, default=None,
+                   help=f"video frames per second (default {RENDER_FPS})")
+    p.add_argument("--scale", type=float, default=1.0, help="resolution factor (1 = 1280x720 px)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     sub.add_parser("devices", help="list audio devices")
     p = sub.add_parser("view", help="draw the engine's OSC stream live in the browser")
     p.add_argument("--listen", default=DEFAULT_OSC, metavar="HOST:PORT",
@@ -611,7 +631,9 @@ def cmd_run(a) -> int:
     return serve(a, source, max_lag_s=a.max_lag, flush=False)
 
 
-def cmd_infer(a) -> int:
+def infer_file(a):
+    """The engine unpaced over ``a.file`` ([--start, --start + --duration), --channel), every frame kept:
+    returns (Recorder, engine, source); what ``infer`` and ``render`` of an audio file run."""
     from .record import Recorder
     from .sources import FileSource, SourceError
 
@@ -625,10 +647,93 @@ def cmd_infer(a) -> int:
         engine.run(source.chunks(), flush=True)
     finally:
         source.close()
-    path = rec.save(a.out, engine.fps)
+    return rec, engine, source
+
+
+def cmd_infer(a) -> int:
+    rec, engine, source = infer_file(a)
+    path = rec.save(a.out, engine.fps, audio_file=a.file)
     report(engine, a, source)
     if not a.quiet:
         LOG.info(f"{len(rec.frames)} frames → {path}")
+    return 0
+
+
+def _check_render_output(out: Path) -> None:
+    """An MP4 path that can be written, checked before any work (EngineError naming what is wrong)."""
+    if out.suffix.lower() != ".mp4":
+        raise EngineError(f"--out {out}: expected a .mp4 file (for a .png or .gif: python -m "
+                          "offline_train.preview)")
+    if out.is_dir():
+        raise EngineError(f"--out {out}: is a folder; expected a .mp4 file path")
+    folder = out.parent
+    if not folder.is_dir():
+        raise EngineError(f"--out {out}: folder {folder} does not exist")
+    try:  # writable? (os.access says yes to root on a read-only mount)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".syncviolin-render-"):
+            pass
+    except OSError as e:
+        raise EngineError(f"--out {out}: cannot write in {folder} ({e.strerror or e}); expected a writable "
+                          "folder") from e
+
+
+def _preview_video():
+    """realtime.preview.video, with what drawing needs installed (EngineError naming the install)."""
+    try:
+        import matplotlib  # noqa: F401
+        import PIL  # noqa: F401
+        import tqdm  # noqa: F401
+    except ImportError as e:
+        raise EngineError(f"render draws with matplotlib, pillow and tqdm, which are not installed ({e}); "
+                          f"install them with: {PREVIEW_INSTALL}") from e
+    from .preview import video
+
+    return video
+
+
+def cmd_render(a) -> int:
+    video = _preview_video()
+    from .preview.clip import clip_from_arrays, load_clip
+
+    if not a.file.is_file():
+        raise EngineError(f"{a.file}: no such file; expected an audio file or an .npz from infer, listen or "
+                          "the dataset builder")
+    if a.audio is not None and not a.audio.is_file():
+        raise EngineError(f"--audio {a.audio}: no such file; expected the take's audio file")
+    fps = RENDER_FPS if a.fps is None else a.fps
+    if not 0 < fps <= 240:
+        raise EngineError(f"--fps must be in (0, 240] frames per second, got {a.fps}")
+    if not 0 < a.scale <= 4:
+        raise EngineError(f"--scale must be in (0, 4] (1 = 1280x720 px), got {a.scale}")
+    if a.duration is not None and not a.duration > 0:
+        raise EngineError(f"--duration must be positive seconds, got {a.duration}")
+    if a.start < 0:
+        raise EngineError(f"--start must be >= 0 s, got {a.start}")
+    _check_render_output(a.out)
+    video._ffmpeg()  # found before any work
+    if a.file.suffix.lower() == ".npz":
+        clip = load_clip(a.file, a.audio)
+        start, duration = a.start, a.duration
+    else:  # an audio file: the engine over it, as infer runs it, then the drawing of its frames
+        if a.audio is not None:
+            raise EngineError("--audio is for an .npz take; an audio file is its own sound")
+        rec, engine, source = infer_file(a)
+        report(engine, a, source)
+        if not rec.frames:
+            raise EngineError(f"{a.file}: the engine answered no frames (the file is shorter than a frame)")
+        clip = clip_from_arrays(rec.arrays(engine.fps, audio_file=a.file), a.file)
+        start, duration = 0.0, None
+    if not clip.has_sound:
+        LOG.warning(f"{a.file}: no sound ({clip.note}); the video has no audio (give --audio FILE)")
+    if duration is None:
+        duration = clip.duration - start
+    progress = not a.quiet and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    r = video.render_mp4(clip, a.out, start, duration, fps=fps, scale=a.scale, progress=progress)
+    took = time.perf_counter() - t0
+    if not a.quiet:
+        LOG.info(f"{r.n_frames} frames ({r.start:.2f}-{r.end:.2f} s at {fps:g} fps) → {r.path}, drawn and "
+                 f"encoded in {took:.1f} s ({r.n_frames / max(took, 1e-9):.1f} frames/s)")
     return 0
 
 
@@ -727,11 +832,11 @@ def cmd_bench(a) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "replay": cmd_replay, "infer": cmd_infer, "devices": cmd_devices,
-            "listen": cmd_listen, "view": cmd_view, "bench": cmd_bench}
+COMMANDS = {"run": cmd_run, "replay": cmd_replay, "infer": cmd_infer, "render": cmd_render,
+            "devices": cmd_devices, "listen": cmd_listen, "view": cmd_view, "bench": cmd_bench}
 
 
-LOGGED = ("run", "replay", "infer")  # the commands whose messages go through LOG (engine_logging)
+LOGGED = ("run", "replay", "infer", "render")  # the commands whose messages go through LOG (engine_logging)
 
 
 def main(argv=None) -> int:

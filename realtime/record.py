@@ -5,7 +5,9 @@ Keys: ``fps``; ``time`` (T,) s of each frame's last sample (media time);
 ``bow``, ``string``, ``finger``, ``position`` (T,) int8 codes (DESIGN.md §4);
 ``post_<head>`` (T, C) float32 posteriors; ``onset`` (T,) bool; ``held`` (T, 4) int8 the held codes
 that the bow and string events follow (:mod:`realtime.events`; -1 before the first); ``pitch_hz`` (T,)
-the heard f0 (0: unvoiced) and ``pitch_confidence`` (T,) (:mod:`realtime.pitch`); ``joint_names``.
+the heard f0 (0: unvoiced) and ``pitch_confidence`` (T,) (:mod:`realtime.pitch`); ``joint_names``;
+``audio_file`` () str, the absolute path of the audio the engine heard (where ``save`` is given it: the
+preview and ``syncviolin render`` take the take's sound from it).
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ class Recorder:
     def __call__(self, frame: Frame) -> None:
         self.frames.append(frame)
 
-    def arrays(self, fps: int) -> dict[str, Any]:
+    def arrays(self, fps: int, audio_file: str | Path | None = None) -> dict[str, Any]:
         fr = self.frames
         out: dict[str, Any] = {
             "fps": np.int64(fps),
@@ -50,10 +52,12 @@ class Recorder:
             out[head] = codes[:, h]
             out[f"post_{head}"] = np.array([f.posteriors[head] for f in fr], np.float32).reshape(
                 len(fr), len(L.CLASSES[head]))
+        if audio_file is not None:
+            out["audio_file"] = np.str_(str(Path(audio_file).resolve()))
         return out
 
-    def save(self, path: str | Path, fps: int) -> Path:
-        return save_npz(path, self.arrays(fps))
+    def save(self, path: str | Path, fps: int, audio_file: str | Path | None = None) -> Path:
+        return save_npz(path, self.arrays(fps, audio_file))
 
 
 def save_npz(path: str | Path, arrays: dict[str, Any]) -> Path:
