@@ -655,7 +655,7 @@ def cmd_infer(a) -> int:
     path = rec.save(a.out, engine.fps, audio_file=a.file)
     report(engine, a, source)
     if not a.quiet:
-        LOG.info(f"{len(rec.frames)} frames → {path}")
+        LOG.info(f"{len(rec)} frames → {path}")
     return 0
 
 
@@ -693,7 +693,7 @@ def _preview_video():
 
 def cmd_render(a) -> int:
     video = _preview_video()
-    from .preview.clip import clip_from_arrays, load_clip
+    from .preview.clip import clip_from_arrays, clip_range, load_clip
 
     if not a.file.is_file():
         raise EngineError(f"{a.file}: no such file; expected an audio file or an .npz from infer, listen or "
@@ -719,17 +719,17 @@ def cmd_render(a) -> int:
             raise EngineError("--audio is for an .npz take; an audio file is its own sound")
         rec, engine, source = infer_file(a)
         report(engine, a, source)
-        if not rec.frames:
+        if len(rec) == 0:
             raise EngineError(f"{a.file}: the engine answered no frames (the file is shorter than a frame)")
         clip = clip_from_arrays(rec.arrays(engine.fps, audio_file=a.file), a.file)
+        del rec  # the clip holds what the drawing needs
         start, duration = 0.0, None
+    start, end = clip_range(clip, start, clip.duration if duration is None else duration)  # end clamped
     if not clip.has_sound:
         LOG.warning(f"{a.file}: no sound ({clip.note}); the video has no audio (give --audio FILE)")
-    if duration is None:
-        duration = clip.duration - start
     progress = not a.quiet and sys.stderr.isatty()
     t0 = time.perf_counter()
-    r = video.render_mp4(clip, a.out, start, duration, fps=fps, scale=a.scale, progress=progress)
+    r = video.render_mp4(clip, a.out, start, end - start, fps=fps, scale=a.scale, progress=progress)
     took = time.perf_counter() - t0
     if not a.quiet:
         LOG.info(f"{r.n_frames} frames ({r.start:.2f}-{r.end:.2f} s at {fps:g} fps) → {r.path}, drawn and "

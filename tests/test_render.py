@@ -170,6 +170,7 @@ def test_render_an_audio_file_and_the_infer_file_of_it(tmp_path, capsys):
     ("out_is_a_folder", "is a folder"),
     ("bad_fps", "--fps must be"),
     ("audio_missing", "--audio .*: no such file"),
+    ("start_outside", "start 5.0 s is outside the file"),
 ])
 def test_render_bad_input_is_one_clear_error_at_start(tmp_path, capsys, case, match):
     take = tmp_path / "take.npz"
@@ -181,7 +182,8 @@ def test_render_bad_input_is_one_clear_error_at_start(tmp_path, capsys, case, ma
             "folder_is_a_file": [take, "--out", take / "x.mp4"],
             "out_is_a_folder": [take, "--out", tmp_path],
             "bad_fps": [take, "--out", tmp_path / "x.mp4", "--fps", "0"],
-            "audio_missing": [take, "--out", tmp_path / "x.mp4", "--audio", tmp_path / "gone.wav"]}[case]
+            "audio_missing": [take, "--out", tmp_path / "x.mp4", "--audio", tmp_path / "gone.wav"],
+            "start_outside": [take, "--out", tmp_path / "x.mp4", "--start", "5"]}[case]
     if case == "unknown":
         np.savez(tmp_path / "other.npz", weights=np.zeros(3))
     if case == "out_is_a_folder":
