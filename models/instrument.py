@@ -58,15 +58,15 @@ def estimate_from_joints(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     from models.skeleton import INDEX
 
-    j = np.asarray(joints, dtype=np.float64)
+    j = np.asarray(joints)  # only the joints used are taken to float64 (a long take: no copy of it all)
     if j.ndim != 3 or j.shape[2] != 3:
         raise ValueError(f"expected joints of shape (T, 75, 3), got {j.shape}")
 
     def unit(v: np.ndarray) -> np.ndarray:
         return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
-    at = {name: j[:, INDEX[name]] for name in ("neck", "l_shoulder", "r_shoulder", "l_index_mcp",
-                                                 "r_thumb_ip", "r_index_mcp")}
+    at = {name: j[:, INDEX[name]].astype(np.float64) for name in ("neck", "l_shoulder", "r_shoulder",
+                                                                 "l_index_mcp", "r_thumb_ip", "r_index_mcp")}
     up = np.array([0.0, 0.0, 1.0])
     fwd = unit(np.cross(up, unit(at["r_shoulder"] - at["l_shoulder"])))
     chin = np.stack([at["neck"][:, 0], at["neck"][:, 1], at["l_shoulder"][:, 2] - ESTIMATE_CHIN_DROP], -1)

@@ -22,36 +22,66 @@ from models import labels as L
 from models import skeleton as S
 
 from .engine import Frame
+from .stepper import HEAD_WIDTH, head_views
+
+BLOCK_FRAMES = 4096  # the recorder's storage grows by this many frames at a time
 
 
 class Recorder:
-    """Collects frames (a sink); :meth:`save` writes them atomically."""
+    """Collects frames (a sink) into compact blocks of arrays (about 1.2 KB a frame, whatever the take's
+    length: no frame objects kept); :meth:`arrays` joins them, :meth:`save` writes them atomically."""
 
     def __init__(self) -> None:
-        self.frames: list[Frame] = []
+        self._blocks: list[dict[str, np.ndarray]] = []
+        self.n_frames = 0
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def _new_block(self, frame: Frame) -> dict[str, np.ndarray]:
+        n, heads = BLOCK_FRAMES, np.shape(frame.heads)
+        return {"time": np.zeros(n, np.float64), "frame": np.zeros(n, np.int64),
+                "joints": np.zeros((n, S.N_JOINTS, 3), np.float32), "onset": np.zeros(n, bool),
+                "held": np.zeros((n, len(L.HEADS)), np.int8), "codes": np.zeros((n, len(L.HEADS)), np.int8),
+                "pitch_hz": np.zeros(n, np.float32), "pitch_confidence": np.zeros(n, np.float32),
+                "heads": np.zeros((n, *heads), np.float32)}
 
     def __call__(self, frame: Frame) -> None:
-        self.frames.append(frame)
+        i = self.n_frames % BLOCK_FRAMES
+        if i == 0:
+            self._blocks.append(self._new_block(frame))
+        b = self._blocks[-1]
+        b["time"][i], b["frame"][i], b["onset"][i] = frame.time_s, frame.index, frame.onset
+        b["joints"][i] = np.reshape(frame.joints, (S.N_JOINTS, 3))
+        b["codes"][i] = frame.codes
+        b["held"][i] = frame.held if frame.held is not None else frame.codes
+        b["pitch_hz"][i], b["pitch_confidence"][i] = frame.pitch_hz, frame.pitch_confidence
+        b["heads"][i] = frame.heads
+        self.n_frames += 1
+
+    def _joined(self, key: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        if not self._blocks:
+            return np.zeros((0, *shape), dtype)
+        return np.concatenate([b[key] for b in self._blocks])[: self.n_frames]
 
     def arrays(self, fps: int, audio_file: str | Path | None = None) -> dict[str, Any]:
-        fr = self.frames
+        nh = len(L.HEADS)
         out: dict[str, Any] = {
             "fps": np.int64(fps),
-            "time": np.array([f.time_s for f in fr], np.float64),
-            "frame": np.array([f.index for f in fr], np.int64),
-            "joints": np.array([f.joints for f in fr], np.float32).reshape(len(fr), S.N_JOINTS, 3),
-            "onset": np.array([f.onset for f in fr], bool),
-            "held": np.array([f.held if f.held is not None else f.codes for f in fr],
-                             np.int8).reshape(len(fr), len(L.HEADS)),
-            "pitch_hz": np.array([f.pitch_hz for f in fr], np.float32),
-            "pitch_confidence": np.array([f.pitch_confidence for f in fr], np.float32),
+            "time": self._joined("time", (), np.float64),
+            "frame": self._joined("frame", (), np.int64),
+            "joints": self._joined("joints", (S.N_JOINTS, 3), np.float32),
+            "onset": self._joined("onset", (), bool),
+            "held": self._joined("held", (nh,), np.int8),
+            "pitch_hz": self._joined("pitch_hz", (), np.float32),
+            "pitch_confidence": self._joined("pitch_confidence", (), np.float32),
             "joint_names": np.array(S.NAMES),
         }
-        codes = np.array([f.codes for f in fr], np.int8).reshape(len(fr), len(L.HEADS))
+        codes = self._joined("codes", (nh,), np.int8)
+        heads = self._joined("heads", (nh, HEAD_WIDTH), np.float32)
         for h, head in enumerate(L.HEADS):
-            out[head] = codes[:, h]
-            out[f"post_{head}"] = np.array([f.posteriors[head] for f in fr], np.float32).reshape(
-                len(fr), len(L.CLASSES[head]))
+            out[head] = codes[:, h].copy()
+            out[f"post_{head}"] = np.ascontiguousarray(head_views(heads)[head])
         if audio_file is not None:
             out["audio_file"] = np.str_(str(Path(audio_file).resolve()))
         return out
