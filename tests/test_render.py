@@ -161,6 +161,19 @@ def test_render_an_audio_file_and_the_infer_file_of_it(tmp_path, capsys):
     assert n > 1.9 * SR and np.corrcoef(a[:n], b[:n])[0, 1] > 0.99
 
 
+def test_render_shows_a_progress_bar_on_a_terminal_only(tmp_path, capsys, monkeypatch):
+    take = tmp_path / "take.npz"
+    np.savez(take, **_infer_arrays(duration=1.0, audio_file=_take_wav(tmp_path)))
+    args = (take, "--out", tmp_path / "x.mp4", "--fps", "10", "--scale", "0.25")
+    rc, text = _render(capsys, *args)
+    assert rc == 0 and "frame/s" not in text and "10 frames (0.00-1.00 s at 10 fps)" in text
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    rc, text = _render(capsys, *args)
+    assert rc == 0 and "\rmp4:" in text and "/10 [" in text and "frame/s]" in text
+    rc, text = _render(capsys, *args, "--quiet")
+    assert rc == 0 and text == ""
+
+
 @pytest.mark.parametrize("case, match", [
     ("missing", "absent.wav: no such file"),
     ("unknown", "not a dataset file: missing keys"),
