@@ -282,17 +282,16 @@ def _mel_of_file(clip: Clip, audio_file: Path) -> np.ndarray:
     except SourceError as e:
         raise PreviewError(f"{audio_file}: {e}") from e
     mel = StreamingLogMel(FeatureConfig(fps=clip.fps))
-    parts = []
+    out = np.empty((clip.n_frames, mel.cfg.n_mels), np.float32)
+    k = 0
     try:
         for chunk in src.chunks():
-            parts.append(mel.push(chunk.samples))
+            m = mel.push(chunk.samples)[: clip.n_frames - k]
+            out[k : k + len(m)] = m
+            k += len(m)
     finally:
         src.close()
-    n_mels = mel.cfg.n_mels
-    m = np.concatenate(parts) if parts else np.zeros((0, n_mels), np.float32)
-    out = np.full((clip.n_frames, n_mels), m.min() if m.size else 0.0, np.float32)  # past the end: quiet
-    k = min(len(m), clip.n_frames)
-    out[:k] = m[:k]
+    out[k:] = out[:k].min() if k else 0.0  # frames past the file's end: as quiet as the quietest
     return out
 
 
