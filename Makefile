@@ -19,7 +19,7 @@ else
 endif
 APT_PACKAGES := fluidsynth libfluidsynth3 fluid-soundfont-gm timgm6mb-soundfont \
 	musescore-general-soundfont-small libsndfile1 ffmpeg libportaudio2 jackd2 liblo-tools puredata-core \
-	chromium
+	chromium blender
 
 .PHONY: setup system-deps demo test lint clean data held-out-data model fetch-data data-source
 

@@ -283,11 +283,13 @@ class Writer:
     """Writes a capture's npz to ``out`` atomically (:func:`realtime.record.save_npz`): checkpoints in a
     background thread (:meth:`checkpoint`, skipped while one is being written) and the last one at the end
     (:meth:`final`, after the running checkpoint). ``audio_file`` is read once, at the first write (one
-    that cannot be read is said once and left out: the recording is written without its sound)."""
+    that cannot be read is said once and left out: the recording is written without its sound). With
+    ``bvh``, :meth:`final` also writes the take as BVH (:mod:`models.bvh`) from the npz's joints."""
 
     def __init__(self, out: str | Path, fps: int, audio_file: str | Path | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, bvh: str | Path | None = None) -> None:
         self.out, self.fps, self.audio_file, self.log = Path(out), int(fps), audio_file, log
+        self.bvh = None if bvh is None else Path(bvh)
         self.checkpoints = 0  # written
         self.last_error = ""
         self._audio: np.ndarray | None = None
@@ -299,6 +301,9 @@ class Writer:
         return self._thread is not None and self._thread.is_alive()
 
     def _write(self, cap: Capture) -> Path:
+        return self._write_arrays(cap)[0]
+
+    def _write_arrays(self, cap: Capture) -> tuple[Path, dict[str, Any]]:
         from .record import save_npz
 
         with self._lock:
@@ -310,7 +315,8 @@ class Writer:
                         self.log(f"syncviolin listen: cannot read --audio {self.audio_file} ({e}); "
                                  "writing the recording without it")
                     self.audio_file = None
-            return save_npz(self.out, cap.arrays(self.fps, self._audio))
+            arrays = cap.arrays(self.fps, self._audio)
+            return save_npz(self.out, arrays), arrays
 
     def _checkpoint(self, cap: Capture) -> None:
         try:
@@ -335,13 +341,23 @@ class Writer:
         return True
 
     def final(self, cap: Capture) -> Path:
-        """Wait for a running checkpoint, then write everything (EngineError when it cannot be written)."""
+        """Wait for a running checkpoint, then write everything, and the BVH (EngineError when it cannot be
+        written)."""
         if self._thread is not None:
             self._thread.join()
         try:
-            return self._write(cap)
+            path, arrays = self._write_arrays(cap)
         except OSError as e:
             raise EngineError(f"cannot write {self.out} ({e.strerror or e}); expected a writable path") from e
+        if self.bvh is not None:
+            from models.bvh import write_bvh
+
+            try:
+                write_bvh(self.bvh, arrays["joints"], self.fps)
+            except OSError as e:
+                raise EngineError(f"--bvh {self.bvh}: cannot write it ({e.strerror or e}); expected a "
+                                  "writable path") from e
+        return path
 
 
 def listen(port: int, *, host: str = "127.0.0.1", coords: str = "zup", idle_s: float = 2.0,

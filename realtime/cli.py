@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="the engine unpaced over a file → PRED.npz")
     p.add_argument("file", type=Path)
     p.add_argument("--out", type=Path, required=True, metavar="PRED.npz")
+    p.add_argument("--bvh", type=Path, default=None, metavar="TAKE.bvh",
+                   help="also write the take as BVH (humanoid rotations, model fps, centimetres, Y up; "
+                        "Blender: File > Import > Motion Capture)")
     _add_model(p)
     _add_file_options(p)
     p.add_argument("--quiet", action="store_true")
@@ -185,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--coords", choices=S.COORD_PRESETS, default="zup", help="the sender's coordinate preset")
     p.add_argument("--out", type=Path, required=True, metavar="STREAMED.npz")
+    p.add_argument("--bvh", type=Path, default=None, metavar="TAKE.bvh",
+                   help="also write what arrived as BVH at the end (the npz's frames, at --fps)")
     p.add_argument("--audio", type=Path, default=None, help="the replayed file (the preview's sound strip)")
     p.add_argument("--fps", type=int, default=60, help="the stream's frame rate")
     p.add_argument("--idle", type=_seconds, default=2.0,
@@ -611,10 +616,39 @@ def cmd_run(a) -> int:
     return serve(a, source, max_lag_s=a.max_lag, flush=False)
 
 
+def check_writable(path: Path | None, flag: str) -> None:
+    """EngineError now, before any work, when ``path`` cannot be written (its folder is made if missing)."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise EngineError(f"{flag} {path}: is a directory; expected a file path")
+    probe = path.with_name(path.name + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(probe, "w"):
+            pass
+        probe.unlink()
+    except OSError as e:
+        raise EngineError(f"{flag} {path}: cannot write it ({e.strerror or e}); expected a file path in a "
+                          "writable directory") from e
+
+
+def write_take_bvh(path: Path, joints, fps: float) -> Path:
+    """The take as BVH (:mod:`models.bvh`); EngineError when it cannot be written."""
+    from models.bvh import write_bvh
+
+    try:
+        return write_bvh(path, joints, fps)
+    except OSError as e:
+        raise EngineError(f"--bvh {path}: cannot write it ({e.strerror or e}); expected a writable "
+                          "path") from e
+
+
 def cmd_infer(a) -> int:
-    from .record import Recorder
+    from .record import Recorder, save_npz
     from .sources import FileSource, SourceError
 
+    check_writable(a.bvh, "--bvh")
     try:
         source = FileSource(a.file, paced=False, start=a.start, duration=a.duration, channel=a.channel)
     except SourceError as e:
@@ -625,10 +659,12 @@ def cmd_infer(a) -> int:
         engine.run(source.chunks(), flush=True)
     finally:
         source.close()
-    path = rec.save(a.out, engine.fps)
+    arrays = rec.arrays(engine.fps)
+    path = save_npz(a.out, arrays)
+    bvh = None if a.bvh is None else write_take_bvh(a.bvh, arrays["joints"], engine.fps)
     report(engine, a, source)
     if not a.quiet:
-        LOG.info(f"{len(rec.frames)} frames → {path}")
+        LOG.info(f"{len(rec.frames)} frames → {path}" + ("" if bvh is None else f" and {bvh}"))
     return 0
 
 
@@ -680,10 +716,11 @@ def cmd_listen(a) -> int:
         raise EngineError(f"--fps must be a frame rate in 1..1000, got {a.fps}")
     if a.audio is not None and not a.audio.is_file():
         raise EngineError(f"--audio {a.audio}: no such file; expected the replayed audio file")
+    check_writable(a.bvh, "--bvh")
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     max_gap = a.max_gap * a.fps
     cap = Capture(a.coords, max_gap=int(min(max_gap, 2**32)), log=log)
-    writer = Writer(a.out, a.fps, a.audio, log=log)
+    writer = Writer(a.out, a.fps, a.audio, log=log, bvh=a.bvh)
     status = None if a.quiet else ListenStatus(writer)
     failed: BaseException | None = None
     with stop_on_signals(threading.Event()) as stop:
@@ -703,7 +740,8 @@ def cmd_listen(a) -> int:
             if failed is not None:
                 raise failed
             raise EngineError("no /syncviolin/joints frames were received; nothing written")
-        print(f"syncviolin listen: {cap.frames()} frames → {path}", file=sys.stderr)
+        also = "" if a.bvh is None else f" and {a.bvh}"
+        print(f"syncviolin listen: {cap.frames()} frames → {path}{also}", file=sys.stderr)
         if failed is not None:
             print(f"syncviolin listen: stopped by an error; everything received is in {path}",
                   file=sys.stderr)

@@ -62,6 +62,28 @@ def tnua_dir() -> Path:
     return data_dir("tnua")
 
 
+@pytest.fixture(scope="session")
+def demo_take(tmp_path_factory) -> tuple[Path, Path]:
+    """The shipped model over realtime/demo/demo.ogg, by ``syncviolin infer --out … --bvh …`` (run once a
+    session): the npz and the BVH."""
+    from realtime import cli
+
+    root = tmp_path_factory.mktemp("demo_take")
+    npz, bvh = root / "demo.npz", root / "demo.bvh"
+    demo = REPO / "realtime" / "demo" / "demo.ogg"
+    assert cli.main(["infer", str(demo), "--out", str(npz), "--bvh", str(bvh), "--quiet"]) == 0
+    return npz, bvh
+
+
+@pytest.fixture(scope="session")
+def demo_joints(demo_take):
+    """(T, 75, 3) float64: the shipped model's joints over the demo (the infer npz's)."""
+    import numpy as np
+
+    with np.load(demo_take[0]) as z:
+        return z["joints"].astype(np.float64)
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """Close with what was skipped for want of data, and how to get it."""
     counts: dict[str, int] = {}

@@ -5,23 +5,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import FIXTURES, REPO
+from conftest import FIXTURES
 
 from models import humanoid as H
 from models import skeleton as S
-
-DEMO = REPO / "realtime" / "demo" / "demo.ogg"
-
-
-@pytest.fixture(scope="session")
-def demo_joints(tmp_path_factory) -> np.ndarray:
-    """The shipped model's joints over the demo, as ``syncviolin infer`` writes them (run once)."""
-    from realtime import cli
-
-    out = tmp_path_factory.mktemp("demo") / "demo.npz"
-    assert cli.main(["infer", str(DEMO), "--out", str(out), "--quiet"]) == 0
-    with np.load(out) as z:
-        return z["joints"].astype(np.float64)
 
 
 def _test_split(out: Path) -> list[np.ndarray]:
