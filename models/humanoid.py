@@ -62,6 +62,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from . import skeleton as S
@@ -273,8 +274,12 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., _I1] * b[..., _I2] - a[..., _I2] * b[..., _I1]
 
 
+_ONES3 = np.ones((3, 1))
+
+
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.sum(a * b, -1, keepdims=True)
+    """(..., 1) dot products over the last axis (3)."""
+    return (a * b) @ _ONES3
 
 
 def _frames(a: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -308,7 +313,7 @@ def _min_rotation(u: np.ndarray, d: np.ndarray) -> np.ndarray:
     """(..., 3, 3) the least rotation taking unit u onto unit d (a half turn about a perpendicular when
     they are opposite)."""
     v = _cross(u, d)
-    c = np.sum(u * d, -1)
+    c = _dot(u, d)[..., 0]
     opposite = c < -1.0 + 1e-9
     f = 1.0 / np.where(opposite, 1.0, 1.0 + c)
     # R = c I + [v]× + v vᵀ / (1 + c)
@@ -373,7 +378,7 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
     cand = (flat @ _QA[:9] + _QA[9]).reshape(-1, 4, 4)  # (N, 4, 4): row k is 4·q·(component k of w, x, y, z)
     k = np.argmax(cand.reshape(-1, 16)[:, _QDIAG], -1)
     q = cand[np.arange(len(cand)), k]
-    q = q / np.sqrt(_dot(q, q))
+    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
     q = np.where(q[:, 3:] < 0, -q, q)
     return q.reshape(shape + (4,))
 
@@ -381,7 +386,7 @@ def quat_from_matrix(R: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions (x, y, z, w), normalised here → (..., 3, 3) rotation matrices."""
     q = np.asarray(q, np.float64)
-    q = q / np.sqrt(_dot(q, q))
+    q = q / np.sqrt((q * q).sum(-1, keepdims=True))
     outer = (q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,))
     return (outer @ _QQ).reshape(q.shape[:-1] + (3, 3))
 
@@ -477,7 +482,7 @@ def _globals(p: np.ndarray) -> np.ndarray:
 def global_rotations_from_joints(joints: np.ndarray) -> np.ndarray:
     """(T, 75, 3) or (75, 3) joints → (T, 52, 3, 3) each bone's global rotation (module docstring)."""
     p, _ = _as_frames(joints)
-    return _globals(p)[:, 1:]
+    return _retarget_compiled(p)[0]
 
 
 _PARENT_JOINT = np.maximum(S.PARENTS, 0)
@@ -487,8 +492,16 @@ _CARRIER0 = np.maximum(CARRIER, 0)
 def retarget(joints: np.ndarray) -> Pose:
     """(T, 75, 3) or (75, 3) joints (native metres) → the humanoid :class:`Pose` (always with a frame axis).
 
-    Rotations are continuous in sign over the frames (:func:`continuous`)."""
+    Rotations are continuous in sign over the frames (:func:`continuous`). Compiled (numba; the first
+    call in a fresh checkout compiles for some seconds, then the cache is used): one frame costs about
+    ten µs."""
     p, _ = _as_frames(joints)
+    _, q, offsets = _retarget_compiled(p)
+    return Pose(root=p[:, 0].copy(), rotations=continuous(q), offsets=offsets)
+
+
+def _retarget_numpy(p: np.ndarray) -> Pose:
+    """:func:`retarget` in numpy, vectorised over the frames: the reference the compiled kernel matches."""
     Gw = _globals(p)
     G = Gw[:, 1:]
     local = np.swapaxes(Gw[:, BONE_PARENTS + 1], -1, -2) @ G
@@ -746,3 +759,189 @@ def _settle_rest_frames() -> None:
 
 
 _settle_rest_frames()
+
+
+# ---------------------------------------------------------------- the per-frame kernel
+# The same computation as _globals() and retarget()'s numpy, frame by frame in compiled loops: numpy's
+# per-call overhead makes one frame cost several hundred µs, the engine retargets every frame.
+def _kernel_tables() -> tuple[np.ndarray, ...]:
+    terms = [(r, v, _W01[k * _NREF + r, v], k) for k in (0, 1) for r in range(_NREF)
+             for v in np.flatnonzero(_W01[k * _NREF + r])]
+    order: list[tuple[int, int, int]] = []
+    for lv, hy, at in _LEVELS:  # level by level: the swing bones, then the bones with a parent share
+        order += [(int(b), 0, -1) for b in lv] + [(int(b), 1, int(a)) for b, a in zip(hy, at, strict=True)]
+    return (np.array([t[0] for t in terms], np.int64), np.array([t[1] for t in terms], np.int64),
+            np.array([t[2] for t in terms], np.float64), np.array([t[3] for t in terms], np.int64),
+            np.array([o[0] for o in order], np.int64), np.array([o[1] for o in order], np.int64),
+            np.array([o[2] for o in order], np.int64), _FINGER_AT.reshape(len(_FINGERS), 3).copy())
+
+
+_TERM_REF, _TERM_VEC, _TERM_W, _TERM_KIND, _SEQ_BONE, _SEQ_KIND, _SEQ_AT, _FINGER_AT3 = _kernel_tables()
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame_nb(a, s, out):  # pragma: no cover - compiled
+    """out (3, 3) = [a, s⊥a, a × s⊥a] as columns (:func:`_frames`)."""
+    k = s[0] * a[0] + s[1] * a[1] + s[2] * a[2]
+    s0, s1, s2 = s[0] - k * a[0], s[1] - k * a[1], s[2] - k * a[2]
+    n = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+    if n < 1e-9:
+        if abs(a[0]) < 0.9:
+            s0, s1, s2 = 1.0, 0.0, 0.0
+        else:
+            s0, s1, s2 = 0.0, 1.0, 0.0
+        k = s0 * a[0] + s1 * a[1] + s2 * a[2]
+        s0, s1, s2 = s0 - k * a[0], s1 - k * a[1], s2 - k * a[2]
+        n = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+    s0, s1, s2 = s0 / n, s1 / n, s2 / n
+    out[0, 0], out[1, 0], out[2, 0] = a[0], a[1], a[2]
+    out[0, 1], out[1, 1], out[2, 1] = s0, s1, s2
+    out[0, 2], out[1, 2], out[2, 2] = a[1] * s2 - a[2] * s1, a[2] * s0 - a[0] * s2, a[0] * s1 - a[1] * s0
+
+
+@numba.njit(cache=True, nogil=True)
+def _mm_nb(A, B, out, at=False):  # pragma: no cover - compiled
+    """out (3, 3) = A · B (Aᵀ · B with ``at``), unrolled: no BLAS call for a 3 × 3."""
+    for i in range(3):
+        for j in range(3):
+            if at:
+                out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+            else:
+                out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _cross_nb(a, b, out):  # pragma: no cover - compiled
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKIND, FING, FSGN, FAT, fpw,
+                 REFIDX, SEQB, SEQK, SEQAT, PW, PJ, CAR, Gout, Qout, Oout):  # pragma: no cover - compiled
+    T, nb, ng = P.shape[0], RDIR.shape[0], GA.shape[0]
+    nv = ng - nb
+    both = np.empty((ng, 3))
+    vec = np.empty((nv + 2, 3))
+    ref = np.empty((REFIDX.shape[0], 3))
+    G = np.empty((nb + 1, 3, 3))
+    F = np.empty((3, 3))
+    R = np.empty((3, 3))
+    L = np.empty((3, 3))
+    c = np.empty(3)
+    c2 = np.empty(3)
+    s = np.empty(3)
+    for t in range(T):
+        for k in range(ng):
+            x0 = P[t, GA[k], 0] - P[t, GB[k], 0]
+            x1 = P[t, GA[k], 1] - P[t, GB[k], 1]
+            x2 = P[t, GA[k], 2] - P[t, GB[k], 2]
+            n = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+            if n > 1e-9:
+                both[k, 0], both[k, 1], both[k, 2] = x0 / n, x1 / n, x2 / n
+            else:
+                both[k] = fallback[k]
+        d = both[:nb]
+        vec[:nv] = both[nb:]
+        for side in range(2):  # the back of the hand, sgn · (hand axis × knuckle line)
+            _cross_nb(vec[2 * side], vec[2 * side + 1], c)
+            n = max(np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), 1e-12)
+            sg = -1.0 if side == 0 else 1.0
+            for i in range(3):
+                vec[nv + side, i] = sg * c[i] / n
+        ref[:] = 0.0
+        for i in range(TREF.shape[0]):
+            r = TREF[i]
+            if TKIND[i] == 0:
+                for m in range(3):
+                    ref[r, m] += TW[i] * vec[TVEC[i], m]
+            else:
+                _cross_nb(vec[TVEC[i]], d[REFIDX[r]], c)
+                for m in range(3):
+                    ref[r, m] += TW[i] * c[m]
+        for f in range(FING.shape[0]):  # each finger's bend plane
+            _cross_nb(d[FING[f, 0]], d[FING[f, 1]], c)
+            _cross_nb(d[FING[f, 1]], d[FING[f, 2]], c2)
+            for ph in range(3):
+                for m in range(3):
+                    ref[FAT[f, ph], m] += fpw * FSGN[f] * (c[m] + c2[m])
+        G[0] = 0.0
+        G[0, 0, 0] = G[0, 1, 1] = G[0, 2, 2] = 1.0
+        for r in range(REFIDX.shape[0]):
+            b = REFIDX[r]
+            _frame_nb(d[b], ref[r], F)
+            _mm_nb(F, RFT[b], G[1 + b])
+        for i in range(SEQB.shape[0]):
+            b = SEQB[i]
+            Gp = G[1 + PAR[b]]
+            if SEQK[i] == 0:  # least rotation from the parent
+                for m in range(3):
+                    s[m] = Gp[m, 0] * RDIR[b, 0] + Gp[m, 1] * RDIR[b, 1] + Gp[m, 2] * RDIR[b, 2]
+                _cross_nb(s, d[b], c)
+                cc = s[0] * d[b, 0] + s[1] * d[b, 1] + s[2] * d[b, 2]
+                if cc < -1.0 + 1e-9:
+                    c2[0], c2[1], c2[2] = 0.3, 0.5, 0.8
+                    _frame_nb(s, c2, F)
+                    for m in range(3):
+                        for q in range(3):
+                            R[m, q] = 2.0 * F[m, 1] * F[q, 1] - (1.0 if m == q else 0.0)
+                else:
+                    f1 = 1.0 / (1.0 + cc)
+                    for m in range(3):
+                        for q in range(3):
+                            R[m, q] = c[m] * c[q] * f1 + (cc if m == q else 0.0)
+                    R[0, 1] -= c[2]
+                    R[0, 2] += c[1]
+                    R[1, 0] += c[2]
+                    R[1, 2] -= c[0]
+                    R[2, 0] -= c[1]
+                    R[2, 1] += c[0]
+                _mm_nb(R, Gp, G[1 + b])
+            else:  # a reference with a share of the parent's roll
+                for m in range(3):
+                    s[m] = ref[SEQAT[i], m] + PW[b] * (Gp[m, 0] * RROLL[b, 0] + Gp[m, 1] * RROLL[b, 1]
+                                                       + Gp[m, 2] * RROLL[b, 2])
+                _frame_nb(d[b], s, F)
+                _mm_nb(F, RFT[b], G[1 + b])
+        for b in range(nb):
+            Gout[t, b] = G[1 + b]
+            _mm_nb(G[1 + PAR[b]], G[1 + b], L, True)
+            m00, m11, m22 = L[0, 0], L[1, 1], L[2, 2]
+            dw, dx, dy, dz = 1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22, 1.0 - m00 + m11 - m22, \
+                1.0 - m00 - m11 + m22
+            if dw >= dx and dw >= dy and dw >= dz:
+                qx, qy, qz, qw = L[2, 1] - L[1, 2], L[0, 2] - L[2, 0], L[1, 0] - L[0, 1], dw
+            elif dx >= dy and dx >= dz:
+                qx, qy, qz, qw = dx, L[0, 1] + L[1, 0], L[0, 2] + L[2, 0], L[2, 1] - L[1, 2]
+            elif dy >= dz:
+                qx, qy, qz, qw = L[0, 1] + L[1, 0], dy, L[1, 2] + L[2, 1], L[0, 2] - L[2, 0]
+            else:
+                qx, qy, qz, qw = L[0, 2] + L[2, 0], L[1, 2] + L[2, 1], dz, L[1, 0] - L[0, 1]
+            n = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+            if qw < 0:
+                n = -n
+            Qout[t, b, 0], Qout[t, b, 1], Qout[t, b, 2], Qout[t, b, 3] = qx / n, qy / n, qz / n, qw / n
+        Oout[t, 0] = 0.0
+        for j in range(1, PJ.shape[0]):
+            Gc = G[1 + CAR[j]]
+            for m in range(3):
+                s[m] = P[t, j, m] - P[t, PJ[j], m]
+            for m in range(3):
+                Oout[t, j, m] = Gc[0, m] * s[0] + Gc[1, m] * s[1] + Gc[2, m] * s[2]
+
+
+_REST_FRAMES_TC = np.ascontiguousarray(_REST_FRAMES_T)  # after _settle_rest_frames()
+_FINGER_SGN_1D = np.ascontiguousarray(_FINGER_SGN[:, 0])
+
+
+def _retarget_compiled(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(T, 75, 3) float64 joints → global rotations (T, 52, 3, 3), local quaternions (T, 52, 4), offsets
+    (T, 75, 3), by the compiled kernel."""
+    T = len(p)
+    G, Q, O = np.empty((T, N_BONES, 3, 3)), np.empty((T, N_BONES, 4)), np.empty((T, S.N_JOINTS, 3))
+    _retarget_nb(np.ascontiguousarray(p, np.float64), _GATHER_A, _GATHER_B, _GATHER_FALLBACK, REST_DIR,
+                 _REST_ROLL, _REST_FRAMES_TC, BONE_PARENTS, _TERM_REF, _TERM_VEC, _TERM_W, _TERM_KIND,
+                 _FINGERS, _FINGER_SGN_1D, _FINGER_AT3, FINGER_PLANE_WEIGHT, _REF_IDX, _SEQ_BONE, _SEQ_KIND,
+                 _SEQ_AT, _PARENT_W, _PARENT_JOINT, _CARRIER0, G, Q, O)
+    return G, Q, O

@@ -188,6 +188,15 @@ def test_forward_kinematics_gives_back_every_joint(takes):
         np.testing.assert_allclose(one.offsets[0], pose.offsets[len(joints) // 2], atol=1e-12)
 
 
+def test_the_compiled_kernel_is_the_numpy_computation(takes):
+    for joints in takes:
+        fast, ref = H.retarget(joints), H._retarget_numpy(joints)
+        np.testing.assert_allclose(fast.rotations, ref.rotations, atol=1e-9)
+        np.testing.assert_allclose(fast.offsets, ref.offsets, atol=1e-12)
+        np.testing.assert_allclose(H.global_rotations_from_joints(joints), H._globals(joints)[:, 1:],
+                                   atol=1e-9)
+
+
 def test_other_proportions_point_every_bone_the_same_way(takes):
     """The rotations alone on a 1.50 m and a 1.95 m rest skeleton: every humanoid bone within 2° of the
     joints' bone, and every one of the 74 skeleton bones whose offset is a bone's own (not a carried
