@@ -9,43 +9,14 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import REQUIRE_DATA
+from conftest import REPO, REQUIRE_DATA
 
 from models import bvh as B
 from models import humanoid as H
 from models import skeleton as S
 from realtime import cli
 
-BLENDER_SCRIPT = '''
-import builtins, json, sys
-_open = builtins.open
-
-
-def _open_without_u(file, mode="r", *args, **kwargs):
-    # Debian's Blender 3.4 BVH importer opens with mode "rU", which Python 3.11 refuses
-    if isinstance(mode, str) and "U" in mode:
-        mode = mode.replace("U", "") or "r"
-    return _open(file, mode, *args, **kwargs)
-
-
-builtins.open = _open_without_u
-import bpy
-
-bvh, out, frames = sys.argv[sys.argv.index("--") + 1:]
-for ob in list(bpy.data.objects):
-    bpy.data.objects.remove(ob)
-bpy.ops.import_anim.bvh(filepath=bvh, global_scale=0.01, axis_forward="-Z", axis_up="Y",
-                        rotate_mode="NATIVE", update_scene_fps=True, update_scene_duration=True)
-arm = bpy.context.view_layer.objects.active
-scene = bpy.context.scene
-res = {"fps": scene.render.fps / scene.render.fps_base, "frame_start": scene.frame_start,
-       "frame_end": scene.frame_end, "frames": {}}
-for f in (int(x) for x in frames.split(",")):
-    scene.frame_set(f + 1)  # the importer puts the file's first frame at frame 1
-    res["frames"][str(f)] = {pb.name: list(arm.matrix_world @ pb.head) for pb in arm.pose.bones}
-with _open(out, "w") as fh:
-    json.dump(res, fh)
-'''
+BLENDER_SCRIPT = REPO / "realtime" / "receivers" / "blender" / "import_bvh.py"
 
 
 def _joints_of(path) -> np.ndarray:
@@ -130,23 +101,24 @@ def test_a_take_with_no_frames_still_writes_a_hierarchy(tmp_path):
 
 @pytest.mark.integration
 def test_blender_imports_the_file_and_its_bones_sit_on_the_joints(demo_take, demo_joints, tmp_path):
-    """Blender from Debian, headless: its BVH importer (Forward −Z, Up Y, Scale 0.01) puts every bone's
-    head (in world space) on its joint at sampled frames, within 5 mm: Blender's (x, y, z) = native
-    (−x, −y, z) in metres, at the file's 60 fps."""
+    """Blender from Debian, headless, by realtime/receivers/blender/import_bvh.py: its BVH importer
+    (Forward −Z, Up Y, Scale 0.01) puts every bone's head (in world space) on its joint at sampled frames,
+    within 5 mm: Blender's (x, y, z) = native (−x, −y, z) in metres, at the file's 60 fps."""
     blender = shutil.which("blender")
     if blender is None:
         reason = "blender is not installed (Debian package blender)"
         if REQUIRE_DATA:
             pytest.fail(f"SYNCVIOLIN_REQUIRE_DATA is set and {reason}", pytrace=False)
         pytest.skip(reason)
-    script, out = tmp_path / "heads.py", tmp_path / "heads.json"
-    script.write_text(BLENDER_SCRIPT)
+    out = tmp_path / "heads.json"
     T = len(demo_joints)
     frames = [0, 1, T // 3, T // 2, T - 1]
     proc = subprocess.run([blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-                           str(script), "--", str(demo_take[1]), str(out), ",".join(map(str, frames))],
+                           str(BLENDER_SCRIPT), "--", str(demo_take[1]), "--heads", str(out),
+                           "--frames", ",".join(map(str, frames)), "--save", str(tmp_path / "take.blend")],
                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0 and out.exists(), proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert (tmp_path / "take.blend").exists()
     res = json.loads(out.read_text())
     assert res["fps"] == pytest.approx(60.0, rel=1e-6) and res["frame_end"] >= T
     flip = np.array([-1.0, -1.0, 1.0])
