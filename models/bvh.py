@@ -124,50 +124,63 @@ def rotation_from_channels(axes: str, degrees: np.ndarray) -> np.ndarray:
     return R
 
 
+CHUNK_FRAMES = 1024  # frames retargeted and formatted at a time: memory stays flat on long takes
+LENGTH_SAMPLES = 4096  # at most this many frames, evenly spread, give the take's median bone lengths
+
+
 @dataclass
-class Motion:
-    """What the writer writes, in BVH axes and centimetres, in file order (:data:`ORDER`): ``offsets``
-    (75, 3) the rest skeleton (the root's: its rest position), ``ends`` (75, 3) End Site offsets (zero for
-    joints with children), ``positions`` (T, 75, 3) each joint's position channels (the root's: where it
-    is; the others': their offset from the parent in its frame), ``angles`` (T, 75, 3) degrees in
-    :data:`ROTATION_ORDER`."""
+class Skeleton:
+    """The hierarchy's numbers, BVH axes, centimetres, in file order (:data:`ORDER`): ``offsets`` (75, 3)
+    the rest skeleton (the root's: its rest position), ``ends`` (75, 3) End Site offsets (zero for joints
+    with children)."""
 
     offsets: np.ndarray
     ends: np.ndarray
-    positions: np.ndarray
-    angles: np.ndarray
 
 
-def motion(joints: np.ndarray) -> Motion:
-    """(T, 75, 3) native joints → the BVH :class:`Motion` (retargeted, in BVH axes)."""
+def _as_take(joints: np.ndarray) -> np.ndarray:
     j = np.asarray(joints, np.float64)
     if j.ndim != 3 or j.shape[1:] != (S.N_JOINTS, 3):
         raise ValueError(f"expected joints (T, {S.N_JOINTS}, 3), got {j.shape}")
-    T = len(j)
-    rest = H.rest_skeleton(H.model_lengths(j)) if T else H.rest_skeleton()
-    pose = H.retarget(j) if T else None
-    C = BVH_FROM_NATIVE
+    return j
+
+
+def skeleton(joints: np.ndarray) -> Skeleton:
+    """The T-pose rest skeleton of a take's median bone lengths (the reference body for no frames)."""
+    j = _as_take(joints)
+    step = max(1, len(j) // LENGTH_SAMPLES)
+    rest = H.rest_skeleton(H.model_lengths(j[::step])) if len(j) else H.rest_skeleton()
     offsets = to_bvh_axes(rest.offsets)
     offsets[0] = to_bvh_axes(rest.positions[0])
     ends = np.zeros((S.N_JOINTS, 3))
     for k in range(S.N_JOINTS):
         if not _KIDS[k]:
             ends[k] = END_SITE_SHARE * offsets[k]
-    if pose is None:
-        return Motion(offsets[ORDER], ends[ORDER], np.zeros((0, S.N_JOINTS, 3)), np.zeros((0, S.N_JOINTS, 3)))
-    G = pose.global_matrices()  # (T, 52, 3, 3) native
-    Gn = G[:, NODE_BONE]  # (T, 75, 3, 3) each node's global rotation
-    parent = np.maximum(S.PARENTS, 0)
-    local = np.swapaxes(Gn[:, parent], -1, -2) @ Gn
+    return Skeleton(offsets[ORDER], ends[ORDER])
+
+
+def channels(joints: np.ndarray, previous: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 75, 3) native joints → BVH position channels (T, 75, 3) cm (the root's: where it is; the
+    others': their offset from the parent in its frame) and rotation channels (T, 75, 3) in degrees, in
+    :data:`ROTATION_ORDER`, both in file order. ``previous`` (75, 3): the last frame's angles, which
+    these continue from without a jump of 360°."""
+    j = _as_take(joints)
+    pose = H.retarget(j)
+    C = BVH_FROM_NATIVE
+    Gn = pose.global_matrices()[:, NODE_BONE]  # (T, 75, 3, 3) each node's global rotation
+    local = np.swapaxes(Gn[:, np.maximum(S.PARENTS, 0)], -1, -2) @ Gn
     local[:, 0] = Gn[:, 0]
-    local = C @ local @ C.T  # in BVH axes
-    angles = np.rad2deg(np.unwrap(euler_zxy(local), axis=0))
+    rad = euler_zxy(C @ local @ C.T)[:, ORDER]  # in BVH axes
+    if previous is not None:
+        rad = np.unwrap(np.concatenate([np.deg2rad(previous)[None], rad]), axis=0)[1:]
+    else:
+        rad = np.unwrap(rad, axis=0)
     positions = to_bvh_axes(pose.offsets)
     positions[:, 0] = to_bvh_axes(pose.root)
-    return Motion(offsets[ORDER], ends[ORDER], positions[:, ORDER], angles[:, ORDER])
+    return positions[:, ORDER], np.rad2deg(rad)
 
 
-def _hierarchy(m: Motion, exact: bool) -> str:
+def _hierarchy(sk: Skeleton, exact: bool) -> str:
     lines = ["HIERARCHY"]
     pos = {int(j): i for i, j in enumerate(ORDER)}
     rot = " ".join(f"{a}rotation" for a in ROTATION_ORDER)
@@ -177,7 +190,7 @@ def _hierarchy(m: Motion, exact: bool) -> str:
         i = pos[j]
         lines.append(f"{ind}{'ROOT' if j == 0 else 'JOINT'} {S.NAMES[j]}")
         lines.append(f"{ind}{{")
-        o = m.offsets[i]
+        o = sk.offsets[i]
         lines.append(f"{ind}\tOFFSET {o[0]:.6f} {o[1]:.6f} {o[2]:.6f}")
         if j == 0 or exact:
             lines.append(f"{ind}\tCHANNELS 6 Xposition Yposition Zposition {rot}")
@@ -186,7 +199,7 @@ def _hierarchy(m: Motion, exact: bool) -> str:
         for c in _KIDS[j]:
             visit(c, depth + 1)
         if not _KIDS[j]:
-            e = m.ends[i]
+            e = sk.ends[i]
             lines.extend([f"{ind}\tEnd Site", f"{ind}\t{{",
                           f"{ind}\t\tOFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}", f"{ind}\t}}"])
         lines.append(f"{ind}}}")
@@ -195,20 +208,23 @@ def _hierarchy(m: Motion, exact: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_motion(out: TextIO, m: Motion, fps: float, exact: bool = True, chunk: int = 512) -> None:
-    """Write a :class:`Motion` as BVH text to ``out`` (frames formatted a chunk at a time)."""
+def write_take(out: TextIO, joints: np.ndarray, fps: float, exact: bool = True,
+               chunk: int = CHUNK_FRAMES) -> None:
+    """Write a take's (T, 75, 3) native joints as BVH text to ``out``, ``chunk`` frames at a time."""
     if not fps > 0:
         raise ValueError(f"expected a frame rate > 0, got {fps}")
-    out.write(_hierarchy(m, exact))
-    T = len(m.positions)
+    j = _as_take(joints)
+    out.write(_hierarchy(skeleton(j), exact))
+    T = len(j)
     out.write(f"MOTION\nFrames: {T}\nFrame Time: {1.0 / fps:.12g}\n")
+    last = None
     for a in range(0, T, chunk):
-        pos, ang = m.positions[a : a + chunk], m.angles[a : a + chunk]
+        pos, ang = channels(j[a : a + chunk], last)
+        last = ang[-1]
         if exact:
             rows = np.concatenate([pos, ang], -1).reshape(len(pos), -1)
         else:
-            rows = np.concatenate([np.concatenate([pos[:, 0], ang[:, 0]], -1),
-                                   ang[:, 1:].reshape(len(pos), -1)], -1)
+            rows = np.concatenate([pos[:, 0], ang[:, 0], ang[:, 1:].reshape(len(pos), -1)], -1)
         np.savetxt(out, rows, fmt="%.4f", delimiter=" ")
 
 
@@ -216,12 +232,12 @@ def write_bvh(path: str | Path, joints: np.ndarray, fps: float, exact: bool = Tr
     """Write a take's (T, 75, 3) native joints as BVH at ``fps`` (module docstring), atomically: a
     reader never sees half a file. Returns the path."""
     path = Path(path)
-    m = motion(joints)
+    j = _as_take(joints)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "w", encoding="ascii", newline="\n") as f:
-            write_motion(f, m, fps, exact)
+            write_take(f, j, fps, exact)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

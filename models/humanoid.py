@@ -1,6 +1,7 @@
 """Retargeting: the 75 joints → a humanoid pose (Unity ``HumanBodyBones``), and back by forward kinematics.
 
-numpy only, vectorised over frames; shared by every output that drives an avatar (BVH, VMC).
+numpy and numba (one compiled kernel per frame, as :mod:`models.features` has; the numpy version, vectorised
+over frames, is kept as its reference); shared by every output that drives an avatar (BVH, VMC).
 
 Pose: the root (hips) position and the LOCAL rotation of each of the 52 humanoid bones in
 :data:`BONE_NAMES`, relative to a T-pose rest skeleton, as unit quaternions ``(x, y, z, w)`` (scalar last,

@@ -78,6 +78,18 @@ def test_rigid_file_poses_the_rest_skeleton_by_the_rotations(tmp_path, demo_join
     assert np.median(np.linalg.norm(got - joints, axis=-1)) < 0.01
 
 
+def test_chunks_write_the_same_file(demo_joints):
+    """Long takes are retargeted and written a chunk at a time (memory stays flat): the same text, the
+    angles continuous across the chunk borders."""
+    import io
+
+    joints = demo_joints[:300]
+    whole, chunked = io.StringIO(), io.StringIO()
+    B.write_take(whole, joints, 60.0, chunk=10_000)
+    B.write_take(chunked, joints, 60.0, chunk=7)
+    assert chunked.getvalue() == whole.getvalue()
+
+
 def test_euler_zxy_round_trip():
     rng = np.random.default_rng(3)
     q = rng.normal(size=(400, 4))
