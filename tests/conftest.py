@@ -63,6 +63,30 @@ def tnua_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def built(shared_data, tmp_path_factory):
+    """A dataset built from three real YTVF pieces (one per split; skipped without the data), once a
+    session."""
+    from offline_train.dataset import build as B
+
+    out = tmp_path_factory.mktemp("ds")
+    rc = B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--pieces", "3",
+                 "--renderer", "builtin", "--seed", "7"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def built_fixture(tmp_path_factory):
+    """The three hand-written YTVF fixture pieces (tests/fixtures/ytvf): one per split, a few seconds."""
+    from offline_train.dataset import build as B
+
+    out = tmp_path_factory.mktemp("ds_fixture")
+    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "builtin", "--seed", "7"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="session")
 def demo_take(tmp_path_factory) -> tuple[Path, Path]:
     """The shipped model over realtime/demo/demo.ogg, by ``syncviolin infer --out … --bvh …`` (run once a
     session): the npz and the BVH."""

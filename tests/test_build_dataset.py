@@ -16,24 +16,6 @@ from offline_train.dataset import build as B
 from offline_train.dataset.readers import read_ytvf
 
 
-@pytest.fixture(scope="session")
-def built(shared_data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds")
-    rc = B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--pieces", "3",
-                 "--renderer", "builtin", "--seed", "7"])
-    assert rc == 0
-    return out
-
-
-@pytest.fixture(scope="session")
-def built_fixture(tmp_path_factory):
-    """The three hand-written YTVF fixture pieces (tests/fixtures/ytvf): one per split, a few seconds."""
-    out = tmp_path_factory.mktemp("ds_fixture")
-    rc = B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "builtin", "--seed", "7"])
-    assert rc == 0
-    return out
-
-
 @pytest.fixture(params=["built", "built_fixture"])
 def build(request):
     """Each build in turn: the real YTVF pieces (skipped without the data) and the fixture pieces."""

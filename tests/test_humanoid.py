@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import FIXTURES
 
 from models import humanoid as H
 from models import skeleton as S
@@ -22,25 +21,15 @@ def _test_split(out: Path) -> list[np.ndarray]:
 
 
 @pytest.fixture(scope="session")
-def fixture_split(tmp_path_factory) -> list[np.ndarray]:
+def fixture_split(built_fixture) -> list[np.ndarray]:
     """The test split of the dataset built from the hand-written YTVF pieces (tests/fixtures/ytvf)."""
-    from offline_train.dataset import build as B
-
-    out = tmp_path_factory.mktemp("humanoid_ds")
-    assert B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(out), "--renderer", "builtin",
-                   "--seed", "7"]) == 0
-    return _test_split(out)
+    return _test_split(built_fixture)
 
 
 @pytest.fixture(scope="session")
-def ytvf_split(shared_data, tmp_path_factory) -> list[np.ndarray]:
-    """The test split of a dataset built from three real YTVF pieces (skipped without the data)."""
-    from offline_train.dataset import build as B
-
-    out = tmp_path_factory.mktemp("humanoid_ytvf")
-    assert B.main(["--ytvf", str(shared_data / "ytvf"), "--out", str(out), "--pieces", "3",
-                   "--renderer", "builtin", "--seed", "7"]) == 0
-    return _test_split(out)
+def ytvf_split(built) -> list[np.ndarray]:
+    """The test split of the dataset built from three real YTVF pieces (skipped without the data)."""
+    return _test_split(built)
 
 
 @pytest.fixture(params=["demo", "fixture_split", "ytvf_split"])
