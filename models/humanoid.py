@@ -45,8 +45,8 @@ Left/RightFoot                  ankle → ball                            the he
 Left/RightToes                  ball → toe                              the heel
 ==============================  ======================================  ================================
 
-Joints that are not a bone's head or tail hang off a bone with an offset in that bone's frame
-(:data:`CARRIER`): r_hip, l_hip on Hips; chest (above spine_upper) on Chest; the collars on UpperChest;
+Joints that do not end a bone starting at their parent joint hang off a bone with an offset in that bone's
+frame (:data:`CARRIER`): r_hip, l_hip on Hips; chest (above spine_upper) on Chest; the collars on UpperChest;
 head (the skull base, above neck) on Neck; the metacarpal bases (``thumb_cmc``, the ``carpal`` joints,
 Unity has no bone for them), the knuckles (``mcp``) and pinky_mcp on Hand; the heel on Foot. The neck, head
 and clavicle twists are not in the 75 joints (their points are nearly in line): those bones take the least
@@ -54,9 +54,9 @@ rotation from their parent, so the head faces where the upper chest faces.
 
 Local offsets: :func:`retarget` also gives every joint's offset from its parent joint in the local frame of
 the bone that carries it (the frame's rest axes turned by the bone's global rotation), per frame: with them
-:func:`forward_kinematics` gives back the joints exactly (the model's bone lengths wobble by up to a few cm
-frame to frame; VMC sends such local positions). With a rest skeleton's fixed offsets it poses a body of
-those proportions: every bone points the way the joints' bone points.
+:func:`forward_kinematics` gives back the joints exactly (the model's bone lengths wobble frame to frame, by
+up to 27 mm over the demo; VMC sends such local positions). With a rest skeleton's fixed offsets it poses a
+body of those proportions: every bone points the way the joints' bone points.
 """
 
 from __future__ import annotations
