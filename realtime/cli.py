@@ -176,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("infer", help="the engine unpaced over a file → PRED.npz")
     p.add_argument("file", type=Path)
     p.add_argument("--out", type=Path, required=True, metavar="PRED.npz")
+    p.add_argument("--bvh", type=Path, default=None, metavar="TAKE.bvh",
+                   help="also write the take as BVH (humanoid rotations, model fps, centimetres, Y up; "
+                        "Blender: File > Import > Motion Capture)")
     _add_model(p)
     _add_file_options(p)
     p.add_argument("--quiet", action="store_true")
@@ -205,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--coords", choices=S.COORD_PRESETS, default="zup", help="the sender's coordinate preset")
     p.add_argument("--out", type=Path, required=True, metavar="STREAMED.npz")
+    p.add_argument("--bvh", type=Path, default=None, metavar="TAKE.bvh",
+                   help="also write what arrived as BVH at the end (the npz's frames, at --fps)")
     p.add_argument("--audio", type=Path, default=None, help="the replayed file (the preview's sound strip)")
     p.add_argument("--fps", type=int, default=60, help="the stream's frame rate")
     p.add_argument("--idle", type=_seconds, default=2.0,
@@ -631,6 +636,27 @@ def cmd_run(a) -> int:
     return serve(a, source, max_lag_s=a.max_lag, flush=False)
 
 
+def check_writable(path: Path | None, flag: str, *, make_folder: bool = True) -> None:
+    """EngineError now, before any work, when ``path`` cannot be written: a folder, a folder missing
+    (made when ``make_folder``), or one where a file cannot be made (os.access says yes to root on a
+    read-only mount, so a file is made and removed)."""
+    if path is None:
+        return
+    if path.is_dir():
+        raise EngineError(f"{flag} {path}: is a folder; expected a file path")
+    folder = path.parent
+    try:
+        if make_folder:
+            folder.mkdir(parents=True, exist_ok=True)
+        elif not folder.is_dir():
+            raise EngineError(f"{flag} {path}: folder {folder} does not exist")
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".syncviolin-"):
+            pass
+    except OSError as e:
+        raise EngineError(f"{flag} {path}: cannot write it ({e.strerror or e}); expected a file path in a "
+                          "writable folder") from e
+
+
 def infer_file(a):
     """The engine unpaced over ``a.file`` ([--start, --start + --duration), --channel), every frame kept:
     returns (Recorder, engine, source); what ``infer`` and ``render`` of an audio file run."""
@@ -651,11 +677,17 @@ def infer_file(a):
 
 
 def cmd_infer(a) -> int:
+    from .capture import write_take_bvh
+    from .record import save_npz
+
+    check_writable(a.bvh, "--bvh")
     rec, engine, source = infer_file(a)
-    path = rec.save(a.out, engine.fps, audio_file=a.file)
+    arrays = rec.arrays(engine.fps, audio_file=a.file)
+    path = save_npz(a.out, arrays)
+    bvh = None if a.bvh is None else write_take_bvh(a.bvh, arrays["joints"], engine.fps)
     report(engine, a, source)
     if not a.quiet:
-        LOG.info(f"{len(rec)} frames → {path}")
+        LOG.info(f"{len(rec)} frames → {path}" + ("" if bvh is None else f" and {bvh}"))
     return 0
 
 
@@ -664,17 +696,7 @@ def _check_render_output(out: Path) -> None:
     if out.suffix.lower() != ".mp4":
         raise EngineError(f"--out {out}: expected a .mp4 file (for a .png or .gif: python -m "
                           "offline_train.preview)")
-    if out.is_dir():
-        raise EngineError(f"--out {out}: is a folder; expected a .mp4 file path")
-    folder = out.parent
-    if not folder.is_dir():
-        raise EngineError(f"--out {out}: folder {folder} does not exist")
-    try:  # writable? (os.access says yes to root on a read-only mount)
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".syncviolin-render-"):
-            pass
-    except OSError as e:
-        raise EngineError(f"--out {out}: cannot write in {folder} ({e.strerror or e}); expected a writable "
-                          "folder") from e
+    check_writable(out, "--out", make_folder=False)
 
 
 def _preview_video():
@@ -785,10 +807,11 @@ def cmd_listen(a) -> int:
         raise EngineError(f"--fps must be a frame rate in 1..1000, got {a.fps}")
     if a.audio is not None and not a.audio.is_file():
         raise EngineError(f"--audio {a.audio}: no such file; expected the replayed audio file")
+    check_writable(a.bvh, "--bvh")
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
     max_gap = a.max_gap * a.fps
     cap = Capture(a.coords, max_gap=int(min(max_gap, 2**32)), log=log)
-    writer = Writer(a.out, a.fps, a.audio, log=log)
+    writer = Writer(a.out, a.fps, a.audio, log=log, bvh=a.bvh)
     status = None if a.quiet else ListenStatus(writer)
     failed: BaseException | None = None
     with stop_on_signals(threading.Event()) as stop:
@@ -808,7 +831,8 @@ def cmd_listen(a) -> int:
             if failed is not None:
                 raise failed
             raise EngineError("no /syncviolin/joints frames were received; nothing written")
-        print(f"syncviolin listen: {cap.frames()} frames → {path}", file=sys.stderr)
+        also = "" if a.bvh is None else f" and {a.bvh}"
+        print(f"syncviolin listen: {cap.frames()} frames → {path}{also}", file=sys.stderr)
         if failed is not None:
             print(f"syncviolin listen: stopped by an error; everything received is in {path}",
                   file=sys.stderr)
