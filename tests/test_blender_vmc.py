@@ -227,14 +227,16 @@ def _run_in_blender(tmp_path, joints: np.ndarray, *, height: float, positions: b
                 for d in bundles(vmc_messages(j, (k + 1) / 60, trackers[k] if trackers else None)):
                     tx.sendto(d, ("127.0.0.1", port))
                 time.sleep(0.02)
-        rest = proc.stdout.read()
-        assert proc.wait(timeout=120) == 0, "".join(lines)[-2000:] + rest[-3000:]
+        lines.append(proc.stdout.read())
+        assert proc.wait(timeout=120) == 0, "".join(lines)[-4000:]
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     res = json.loads(out.read_text())
-    assert sorted(map(int, res["frames"])) == list(range(1, len(joints) + 1)) and res["bad"] == 0
+    got = sorted(map(int, res["frames"]))
+    assert got == list(range(1, len(joints) + 1)) and res["bad"] == 0, (got, res["datagrams"], res["bad"],
+                                                                          "".join(lines)[-2000:])
     return res
 
 
