@@ -187,8 +187,27 @@ while len(out) < args["frames"] and time.monotonic() < deadline:
             "tails": {pb.name: list(mw @ pb.tail) for pb in arm.pose.bones},
             "violin": [list(r) for r in violin.matrix_world]}
     time.sleep(0.001)
+ticked = None
+if args["panel"]:  # the panel's way: Start listens on the scene's port, the timer's function poses
+    rx.close()
+    scene.syncviolin_vmc_port = rx.port
+    scene.syncviolin_vmc_violin = violin
+    assert bpy.ops.syncviolin.vmc_start() == {"FINISHED"}
+    assert bpy.app.timers.is_registered(V._tick)
+    panel_rx = V._state["receiver"]
+    print("VMC_PANEL", flush=True)
+    deadline = time.monotonic() + args["timeout"]
+    while panel_rx.frames < 1 and time.monotonic() < deadline:
+        assert V._tick() == 1.0 / 120.0
+        time.sleep(0.001)
+    bpy.context.view_layer.update()
+    mw = arm.matrix_world
+    ticked = {"time": panel_rx.time, "heads": {pb.name: list(mw @ pb.head) for pb in arm.pose.bones},
+              "violin": [list(r) for r in violin.matrix_world]}
+    assert bpy.ops.syncviolin.vmc_stop() == {"FINISHED"} and V._state["receiver"] is None
 with open(args["out"], "w") as f:
-    json.dump({"frames": out, "rest": rest, "datagrams": rx.datagrams, "bad": rx.bad_datagrams}, f)
+    json.dump({"frames": out, "rest": rest, "datagrams": rx.datagrams, "bad": rx.bad_datagrams,
+               "ticked": ticked}, f)
 V.unregister()
 '''
 
@@ -203,13 +222,16 @@ def _blender():
     return blender
 
 
-def _run_in_blender(tmp_path, joints: np.ndarray, *, height: float, positions: bool, trackers=None) -> dict:
+def _run_in_blender(tmp_path, joints: np.ndarray, *, height: float, positions: bool, trackers=None,
+                    panel: bool = False) -> dict:
     """Start Blender headless with the add-on listening, send each frame k of ``joints`` as VMC (time
-    (k + 1)/60), and return what Blender reports per frame: bone heads and tails in world space."""
+    (k + 1)/60), and return what Blender reports per frame: bone heads and tails in world space. With
+    ``panel``, then the last frame once more to the panel's receiver (the Start operator and the timer's
+    function, called by the script): "ticked"."""
     script, out = tmp_path / "vmc_pose.py", tmp_path / "posed.json"
     script.write_text(BLENDER_SCRIPT)
     args = {"addon_dir": str(ADDON.parent), "height": height, "positions": positions,
-            "frames": len(joints), "timeout": 60, "out": str(out)}
+            "frames": len(joints), "timeout": 60, "out": str(out), "panel": panel}
     proc = subprocess.Popen([_blender(), "-b", "--factory-startup", "--python-exit-code", "1", "--python",
                              str(script), "--", json.dumps(args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
@@ -227,6 +249,14 @@ def _run_in_blender(tmp_path, joints: np.ndarray, *, height: float, positions: b
                 for d in bundles(vmc_messages(j, (k + 1) / 60, trackers[k] if trackers else None)):
                     tx.sendto(d, ("127.0.0.1", port))
                 time.sleep(0.02)
+            if panel:
+                for line in proc.stdout:
+                    lines.append(line)
+                    if line.startswith("VMC_PANEL"):
+                        break
+                k = len(joints) - 1
+                for d in bundles(vmc_messages(joints[k], (k + 1) / 60, trackers[k] if trackers else None)):
+                    tx.sendto(d, ("127.0.0.1", port))
         lines.append(proc.stdout.read())
         assert proc.wait(timeout=120) == 0, "".join(lines)[-4000:]
     finally:
@@ -260,7 +290,7 @@ def test_blender_poses_the_armature_onto_the_joints(demo_joints, tmp_path):
     q = rng.normal(size=(len(ks), 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     trackers = [{"violin": (joints[i, 0] + [0.1, 0.2, 0.3], q[i])} for i in range(len(ks))]
-    res = _run_in_blender(tmp_path, joints, height=1.70, positions=True, trackers=trackers)
+    res = _run_in_blender(tmp_path, joints, height=1.70, positions=True, trackers=trackers, panel=True)
     for i in range(len(ks)):
         f = res["frames"][str(i + 1)]
         heads = np.array([f["heads"][n] for n in H.BONE_NAMES]) * FLIP
@@ -272,6 +302,12 @@ def test_blender_poses_the_armature_onto_the_joints(demo_joints, tmp_path):
         np.testing.assert_allclose(m[:3, 3] * FLIP, trackers[i]["violin"][0], atol=1e-5)
         np.testing.assert_allclose(m[:3, :3] * FLIP[:, None] * FLIP[None, :], H.quat_to_matrix(q[i]),
                                    atol=1e-5)
+    # the panel's Start and its timer's function pose the same way, the violin from the scene's setting
+    ticked = res["ticked"]
+    assert round(ticked["time"] * 60) == len(ks)
+    heads = np.array([ticked["heads"][n] for n in H.BONE_NAMES]) * FLIP
+    assert np.linalg.norm(heads - joints[-1][H.BONE_HEAD], axis=-1).max() < 0.005
+    np.testing.assert_allclose(np.array(ticked["violin"])[:3, 3] * FLIP, trackers[-1]["violin"][0], atol=1e-5)
 
 
 @pytest.mark.integration
