@@ -255,9 +255,8 @@ class VMCReceiver:
     returns the frames completed (each a dict: "root", "bones", "trackers", "time")."""
 
     def __init__(self, port: int = DEFAULT_PORT, host: str = "0.0.0.0"):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind((host, int(port)))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # no SO_REUSEADDR: a port in use
+        self.sock.bind((host, int(port)))  # by another receiver is an error here, not a silent share
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
         self.root: tuple | None = None
@@ -402,6 +401,8 @@ def create_armature(name: str = "SyncViolinist", height: float | None = None, co
     scale = 1.0 if not height else float(height) / REST_HEIGHT_M
     data = bpy.data.armatures.new(name)
     obj = bpy.data.objects.new(name, data)
+    if context.object is not None and context.object.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
     context.collection.objects.link(obj)
     for other in context.view_layer.objects:
         other.select_set(False)
