@@ -100,10 +100,10 @@ def test_the_addon_rest_skeleton_is_generated_from_the_humanoid():
     rest = H.rest_skeleton()
     head = np.array([b[2] for b in V.BONES]) * [-1, -1, 1]  # back to the native axes
     tail = np.array([b[3] for b in V.BONES]) * [-1, -1, 1]
-    np.testing.assert_allclose(head, rest.positions[H.BONE_HEAD], atol=6e-5)
-    np.testing.assert_allclose(tail, rest.positions[H.BONE_TAIL], atol=6e-5)
+    np.testing.assert_allclose(head, rest.positions[H.BONE_HEAD], atol=6e-6)
+    np.testing.assert_allclose(tail, rest.positions[H.BONE_TAIL], atol=6e-6)
     d = (tail - head) / np.linalg.norm(tail - head, axis=-1, keepdims=True)
-    assert np.degrees(np.arccos(np.clip(np.sum(d * H.REST_DIR, -1), -1, 1))).max() < 0.5
+    assert np.degrees(np.arccos(np.clip(np.sum(d * H.REST_DIR, -1), -1, 1))).max() < 0.05
     assert V.REST_HEIGHT_M == pytest.approx(1.70) and V.DEFAULT_PORT == 39539
 
 

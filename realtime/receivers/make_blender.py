@@ -29,14 +29,14 @@ def to_blender_axes(p: np.ndarray) -> np.ndarray:
 def rest_table() -> tuple[float, list[tuple[str, str, tuple[float, ...], tuple[float, ...]]]]:
     """The reference body's height (what ``rest_skeleton(height=…)`` scales from) and, per humanoid
     bone (parents first), (name, parent name or "", head, tail) in Blender's axes, metres rounded to
-    0.1 mm."""
+    0.01 mm."""
     rest = H.rest_skeleton()
     pos = to_blender_axes(rest.positions)
     rows = []
     for b, name in enumerate(H.BONE_NAMES):
         parent = "" if H.BONE_PARENTS[b] < 0 else H.BONE_NAMES[H.BONE_PARENTS[b]]
-        head = tuple(float(round(x, 4)) + 0.0 for x in pos[H.BONE_HEAD[b]])
-        tail = tuple(float(round(x, 4)) + 0.0 for x in pos[H.BONE_TAIL[b]])
+        head = tuple(float(round(x, 5)) + 0.0 for x in pos[H.BONE_HEAD[b]])
+        tail = tuple(float(round(x, 5)) + 0.0 for x in pos[H.BONE_TAIL[b]])
         rows.append((name, parent, head, tail))
     return float(S.REFERENCE_HEIGHT_M), rows
 
