@@ -22,7 +22,8 @@ Unity's axes (left-handed, y up, z forward, metres) become Blender's with the pe
 
 An armature's bones are found by their ``HumanBodyBones`` names (Hips, Spine, …, RightLittleDistal). The
 panel's *Create armature* builds one: the project's T-pose rest skeleton (``models.humanoid.rest_skeleton``)
-for the height asked, every bone's rest rotation the identity. Any armature with those bone names works:
+for the height asked: the pose in which the stream's rotations are all the identity. Any armature with
+those bone names works:
 a VMC rotation is turned into the bone's own rest frame (``basis = Rrestᵀ · Gparentᵀ · G · Rrest``,
 with G the bone's rotation in the world built from the stream's local rotations, Rrest the bone's rest
 matrix in the armature). *Apply bone positions* also moves every bone's head to where the stream puts it (the
