@@ -482,6 +482,7 @@ class FileSource(_Source):
         self._ring_frames = max(int(ring_seconds * self.samplerate), 2 * self.block)
         self._low_latency = low_latency
         self._stop = threading.Event()
+        self._read_lock = threading.Lock()  # the reader, between a read and close()
         self._thread: threading.Thread | None = None
         try:
             self._monitor: _Monitor | None = _Monitor(self.samplerate) if monitor else None
@@ -504,10 +505,13 @@ class FileSource(_Source):
         """The next ``frames`` (default one block) of the segment, looping if asked; (0, ch) at the end
         or when stopped."""
         n = frames or self.block
-        data = self._reader.read(n)
-        if data.shape[0] == 0 and self.loop and not self._stop.is_set():
-            self._reader.rewind()
+        with self._read_lock:  # close() from another thread waits for a read in progress
+            if self._stop.is_set():
+                return np.zeros((0, self.channels), np.float32)
             data = self._reader.read(n)
+            if data.shape[0] == 0 and self.loop and not self._stop.is_set():
+                self._reader.rewind()
+                data = self._reader.read(n)
         self._frames_read += data.shape[0]
         return data
 
@@ -600,7 +604,8 @@ class FileSource(_Source):
             self._thread.join(timeout=2.0)
         if self._monitor is not None:
             self._monitor.close()
-        self._reader.close()
+        with self._read_lock:  # never under a read: unpaced, the engine's thread reads (a crash before)
+            self._reader.close()
 
 
 # ---- PortAudio -----------------------------------------------------------------------------------------

@@ -612,3 +612,36 @@ def test_imports_stay_light():
     code = f"import sys, realtime.sources; print(sorted({heavy} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "[]"
+
+
+def test_closing_an_unpaced_file_source_waits_for_the_read_in_progress(tmp_path):
+    """Unpaced, the engine's thread reads the file; close() from another thread (a stop) must never close
+    the reader under that read (it crashed the process, intermittently, at the end of replay --fast)."""
+    path = tmp_path / "x.wav"
+    sf.write(path, np.zeros(48000, np.float32), 24000)
+    src = FileSource(path, paced=False, loop=True)
+    reader = src._reader
+    reading, overlaps = threading.Event(), []
+    real_read, real_close = reader.read, reader.close
+    busy = [False]
+
+    def slow_read(n):
+        busy[0] = True
+        reading.set()
+        time.sleep(0.2)
+        try:
+            return real_read(n)
+        finally:
+            busy[0] = False
+
+    def close():
+        overlaps.append(busy[0])
+        real_close()
+
+    reader.read, reader.close = slow_read, close
+    consumer = threading.Thread(target=lambda: [None for _ in src.chunks()], daemon=True)
+    consumer.start()
+    assert reading.wait(5)
+    src.close()
+    consumer.join(5)
+    assert overlaps == [False] and not consumer.is_alive()
