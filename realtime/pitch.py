@@ -151,11 +151,13 @@ class PitchStream:
 
     def push(self, samples: np.ndarray) -> list[tuple[float, float]]:
         x = np.asarray(samples, dtype=np.float32).ravel()
-        if self._fill + len(x) > len(self._buf):
-            keep = self._buf[self._fill - self.span: self._fill]
-            grown = np.zeros(max(2 * len(self._buf), self.span + len(x) + self.hop), np.float32)
-            grown[: self.span] = keep
-            self._buf, self._fill = grown, self.span
+        if self._fill + len(x) > len(self._buf):  # keep the last span samples at the head, and room for x
+            keep = self._buf[self._fill - self.span: self._fill].copy()
+            size = max(len(self._buf), self.span + len(x) + self.hop, 4 * self.span)
+            if size > len(self._buf):  # grows only for a chunk longer than any before: bounded memory
+                self._buf = np.zeros(size, np.float32)
+            self._buf[: self.span] = keep
+            self._fill = self.span
         self._buf[self._fill: self._fill + len(x)] = x
         self._fill += len(x)
         self._received += len(x)

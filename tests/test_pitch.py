@@ -66,6 +66,20 @@ def test_frames_come_in_order_whatever_the_chunking_and_flush_answers_the_look_a
     assert len(part + la.flush()) == len(x) // HOP
 
 
+def test_the_buffer_stays_bounded_over_a_long_stream():
+    """Ten minutes in the engine's chunk sizes: the tracker keeps a bounded buffer (it doubled on every
+    fill before, and grew with the stream: some 170 MB in half an hour), and hears the same."""
+    x = np.concatenate([tone(440.0, 1.0), tone(587.3, 1.0)])
+    ps, whole = PitchStream(), PitchStream()  # whole: the same stream, two seconds a push
+    sizes = set()
+    for _ in range(300):  # 300 × 2 s
+        got = [v for i in range(0, len(x), 2000) for v in ps.push(x[i: i + 2000])]
+        assert got == whole.push(x)
+        sizes.add(len(ps._buf))
+    assert max(sizes) <= 4 * ps.span + 2000 + HOP, sizes
+    assert len(sizes) <= 2  # it grows once, to fit the chunk, and stays
+
+
 def test_silence_and_noise_are_unvoiced():
     assert all(c == 0.0 and f == 0.0 for f, c in PitchStream().push(np.zeros(SR, np.float32)))
     noise = (0.05 * np.random.default_rng(1).standard_normal(SR)).astype(np.float32)
