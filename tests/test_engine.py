@@ -12,14 +12,26 @@ from conftest import export_test_model
 
 from models import labels as L
 from models.features import FeatureConfig, logmel
+from realtime import record
 from realtime.engine import Engine
 from realtime.errors import EngineError
 from realtime.events import HoldConfig, held
 from realtime.fingering import fingering_row
-from realtime.record import Recorder
 from realtime.stepper import StepOutput, Stepper
 
 SR, HOP = 24000, 400
+
+
+class Recorder(record.Recorder):
+    """The engine's recorder, keeping every Frame as well (the tests look at them one by one)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.frames: list = []
+
+    def __call__(self, frame) -> None:
+        super().__call__(frame)
+        self.frames.append(frame)
 
 
 @dataclass
