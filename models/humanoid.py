@@ -501,6 +501,52 @@ def retarget(joints: np.ndarray) -> Pose:
     return Pose(root=p[:, 0].copy(), rotations=continuous(q), offsets=offsets)
 
 
+@dataclass
+class BoneLocals:
+    """What VMC sends of a pose over T frames (native frame, metres): ``root`` (T, 3) the hips' position
+    (the pelvis joint); ``positions`` (T, 52, 3) each bone's head relative to its parent bone's head, in
+    the parent bone's local frame (the Hips': the pelvis in the world); ``rotations`` (T, 52, 4) the
+    local rotations (x, y, z, w) of :func:`retarget`, w ≥ 0 (not made continuous over frames)."""
+
+    root: np.ndarray
+    positions: np.ndarray
+    rotations: np.ndarray
+
+
+_HEAD_PARENT = BONE_HEAD[np.maximum(BONE_PARENTS, 0)]
+_PARENT0 = np.maximum(BONE_PARENTS, 0)
+
+
+def bone_locals(joints: np.ndarray) -> BoneLocals:
+    """(T, 75, 3) or (75, 3) joints (native metres) → :class:`BoneLocals`: the compiled kernel of
+    :func:`retarget` once, then each bone's head in its parent's frame. Forward kinematics over the bones
+    (a bone's world rotation is its parent's times its local rotation; its head is the parent's head plus
+    the parent's world rotation of its local position) gives back the 52 bones' head joints exactly."""
+    p, _ = _as_frames(joints)
+    G, q, _ = _retarget_compiled(p)
+    local = np.empty((len(p), N_BONES, 3))
+    _locals_nb(p, G, BONE_HEAD, _HEAD_PARENT, _PARENT0, local)
+    return BoneLocals(root=p[:, 0].copy(), positions=local, rotations=q)
+
+
+@numba.njit(cache=True, nogil=True)
+def _locals_nb(P, G, HEAD, HEADPAR, PAR, out):  # pragma: no cover - compiled
+    """out (T, 52, 3): each bone's head minus its parent's, in the parent's frame (Gₚᵀ d); the Hips: the
+    pelvis."""
+    for t in range(P.shape[0]):
+        out[t, 0, 0], out[t, 0, 1], out[t, 0, 2] = P[t, 0, 0], P[t, 0, 1], P[t, 0, 2]
+        for b in range(1, HEAD.shape[0]):
+            h, hp, g = HEAD[b], HEADPAR[b], G[t, PAR[b]]
+            d0, d1, d2 = P[t, h, 0] - P[t, hp, 0], P[t, h, 1] - P[t, hp, 1], P[t, h, 2] - P[t, hp, 2]
+            for m in range(3):
+                out[t, b, m] = g[0, m] * d0 + g[1, m] * d1 + g[2, m] * d2
+
+
+def warm_up() -> None:
+    """Compile (a fresh checkout) or load from the cache the retargeting kernel now, not on a first frame."""
+    retarget(rest_skeleton().positions)
+
+
 def _retarget_numpy(p: np.ndarray) -> Pose:
     """:func:`retarget` in numpy, vectorised over the frames: the reference the compiled kernel matches."""
     Gw = _globals(p)

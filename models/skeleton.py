@@ -113,6 +113,40 @@ def native_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
 
 
+# each preset's axis map as (the native axes it takes, in order; its determinant): a preset's vector is
+# scale · native[axes]; a map of determinant −1 (both presets here: left-handed) is a reflection
+_AXIS_MAPS = {"zup": ((0, 1, 2), 1.0), "unity": ((0, 2, 1), -1.0), "unreal": ((1, 0, 2), -1.0)}
+
+
+def convert_rotation(quaternions: np.ndarray, preset: str) -> np.ndarray:
+    """Native (..., 4) unit quaternions (x, y, z, w) → the same rotations written in ``preset``'s axes.
+
+    A preset's point is p' = s·M p (:func:`convert_coords`; M a permutation of the axes, s the unit's scale,
+    which a rotation does not see), so a rotation R of the native frame is M R Mᵀ there. For a reflection
+    (det M = −1: ``unity``, ``unreal``) that turns the axis with M and reverses the angle's sense, so the
+    quaternion's vector part becomes −M (x, y, z) and w stays: unity (x, y, z, w) → (−x, −z, −y, w),
+    unreal → (−y, −x, −z, w). The quaternion then rotates the preset's vectors by the usual formula (the
+    one Unity's ``Quaternion * Vector3`` and Unreal's ``FQuat::RotateVector`` use on their own axes)."""
+    q = np.asarray(quaternions)
+    if q.shape[-1] != 4:
+        raise ValueError(f"expected (..., 4) quaternions (x, y, z, w), got shape {q.shape}")
+    if preset not in _AXIS_MAPS:
+        raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
+    axes, det = _AXIS_MAPS[preset]
+    if preset == "zup":
+        return q
+    out = np.empty_like(q)
+    out[..., :3] = det * q[..., list(axes)]
+    out[..., 3] = q[..., 3]
+    return out
+
+
+def native_rotation(quaternions: np.ndarray, preset: str) -> np.ndarray:
+    """The inverse of :func:`convert_rotation`: ``preset`` (..., 4) quaternions → native ones (each of the
+    maps here is its own inverse)."""
+    return convert_rotation(quaternions, preset)
+
+
 def bone_lengths(joints: np.ndarray) -> np.ndarray:
     """(T, 75, 3) positions → (T, n_bones) lengths in the same unit, bones in :data:`BONES` order."""
     j = np.asarray(joints)
