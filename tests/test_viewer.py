@@ -29,6 +29,7 @@ import pytest
 from pythonosc.udp_client import SimpleUDPClient
 from test_receivers import PITCHES
 
+from models import instrument
 from models import labels as L
 from models import skeleton as S
 from realtime.errors import EngineError
@@ -217,6 +218,13 @@ def test_sse_sends_the_newest_frame_as_json(viewer):
         f = ev["frame"]
         assert ev["seq"] == 1 and f["index"] == 42 and f["codes"] == CODES and f["confidence"] == CONF
         assert np.allclose(f["joints"], POSE, atol=1e-4)
+        props = instrument.props(POSE)  # the props, by the one estimate, in every frame pushed
+        assert set(f["violin"]) == set(f["bow"]) == {"position", "quaternion", "points"}
+        np.testing.assert_allclose(f["violin"]["position"], props.violin_position[0], atol=1e-4)
+        np.testing.assert_allclose(f["violin"]["quaternion"], props.violin_rotation[0], atol=1e-4)
+        np.testing.assert_allclose(f["violin"]["points"], props.violin[0], atol=1e-4)
+        np.testing.assert_allclose(f["bow"]["points"], props.bow[0], atol=1e-4)
+        np.testing.assert_allclose(f["bow"]["quaternion"], props.bow_rotation[0], atol=1e-4)
         assert ev["status"] == {"fps": 59.9, "p50_ms": 3.25, "p99_ms": 7.5, "dropped": 2, "uptime_s": 0.0,
                                 "input": "running", "bad_blocks": 0, "osc_errors": 0, "failing": 0,
                                 "destinations": ""}
@@ -646,6 +654,11 @@ def test_page_draws_the_skeleton_in_a_real_browser(viewer):
         assert text["v-position"] == "1st" and text["s-fps"] == "60.0" and text["s-dropped"] == "1"
         assert text["s-latency"] == "3.2 / 6.8 ms" and text["conn"] == "live" and int(text["s-frame"]) > 1000
         assert text["s-pitch"] == PITCH_TEXT
+        # the violin and the bow drawn where the server's estimate (models.instrument.props) puts them
+        drawn = browser.eval("syncviolinView.props")
+        props = instrument.props(POSE)
+        np.testing.assert_allclose(drawn["endpin"], props.violin_position[0], atol=1e-4)
+        np.testing.assert_allclose([drawn["frog"], drawn["tip"]], props.bow[0], atol=1e-4)
         assert browser.eval("document.getElementById('s-bad').hidden")  # no OSC listener: no such row
         viewer.set_bad_datagrams(3)  # what syncviolin view's listener reports
         browser.wait_for("document.getElementById('s-bad').textContent === '3' && "

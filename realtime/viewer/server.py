@@ -26,6 +26,10 @@ An event's JSON::
      "notes": 96,                     # frames published with onset true so far (none lost when the page
                                       # skips frames: it flashes when this grows)
      "frame": {"index": 811, "time_s": 13.52, "joints": [[x, y, z] × 75],  # metres, native frame
+               "violin": {"position": [x, y, z], "quaternion": [x, y, z, w],  # the props, estimated
+                          "points": [[x, y, z] × 4]},  # (models.instrument.props): scroll, nut,
+               "bow": {"position": …, "quaternion": …,  # bridge, endpin
+                       "points": [[x, y, z] × 2]},  # frog, tip
                "codes": [bow, string, finger, position], "confidence": [c × 4], "onset": false,
                "pitch_hz": 440.2, "pitch_confidence": 0.93,  # heard f0 (0: unvoiced; null: none heard)
                "latency_ms": 3.1} | null,
@@ -53,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from models import instrument as INS
 from models import labels as L
 from models import skeleton as S
 
@@ -88,6 +93,22 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
     raise TypeError(f"expected JSON-able values (numbers, lists, numpy arrays), got {type(o).__name__}")
+
+
+def with_props(frame: Any) -> Any:
+    """A published frame with the violin and the bow added, when it has joints and no props yet
+    (:func:`models.instrument.props`, the estimate every output shares: the page draws them, it estimates
+    nothing). Anything else comes back as it is."""
+    if not isinstance(frame, dict) or "violin" in frame or frame.get("joints") is None:
+        return frame
+    j = np.asarray(frame["joints"], dtype=np.float64)
+    if j.shape != (S.N_JOINTS, 3) or not np.isfinite(j).all():
+        return frame
+    p = INS.props(j)
+    return {**frame,
+            "violin": {"position": p.violin_position[0], "quaternion": p.violin_rotation[0],
+                       "points": p.violin[0]},
+            "bow": {"position": p.bow_position[0], "quaternion": p.bow_rotation[0], "points": p.bow[0]}}
 
 
 def _finite(x: float) -> float | None:
@@ -272,6 +293,7 @@ class ViewerServer:
             seq, notes, bad = self._seq, self._notes, self._bad
             if self._encoded[0] == version:
                 return self._encoded
+        frame = with_props(frame)  # here, in a browser's thread: the engine's publish stays a store
         try:
             data = json.dumps({"seq": seq, "notes": notes, "frame": frame, "status": status,
                                "bad_datagrams": bad},

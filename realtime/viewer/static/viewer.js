@@ -7,7 +7,11 @@
 // view's rejected OSC datagrams; null in the engine's view)}. Joints are metres in the native frame:
 // z up, x to the performer's right, y forward (towards the audience), origin on the floor between the
 // feet. pitch_hz is the heard f0 (0: unvoiced; null or absent: none heard).
-// The violin and the bow are estimated here from the joints (see estimateInstrument).
+// The violin and the bow come with each frame: frame.violin and frame.bow, {position, quaternion (x, y, z, w),
+// points}, estimated by the server from the joints (models.instrument.props, the one estimate the OSC
+// streams and the preview use too; the page estimates nothing). Violin axes: +x across the strings
+// towards the E string, +y from the endpin towards the scroll, +z out of the top; bow: +y frog → tip,
+// +z from the hair towards the stick.
 "use strict";
 
 (() => {
@@ -47,12 +51,6 @@
   const FINGERBOARD_END_S = NUT_S - 0.27;
   const BODY_OUTLINE = [[0.0, 0.0], [0.015, 0.068], [0.065, 0.101], [0.125, 0.094], [0.152, 0.070],
     [0.185, 0.055], [0.218, 0.072], [0.280, 0.083], [0.328, 0.064], [0.356, 0.0]];  // (along, half width)
-  const ROLL = 25 * Math.PI / 180;     // the violin rolled about its long axis, G side up
-  const BOW_LENGTH = 0.75;
-  // The bow crosses the strings BOW_AIM_S from the chin end, BOW_AIM_H above the top: between the bridge
-  // and the fingerboard's end. On the procedural violinist's takes this puts the bow's direction within
-  // 4° of the true one on average (aiming 5 cm from the chin end: 24°).
-  const BOW_AIM_S = 0.20, BOW_AIM_H = 0.04;
 
   // ------------------------------------------------------------------ state
   const canvas = document.getElementById("stage");
@@ -154,25 +152,23 @@
     return joints;
   }
 
-  // The violin and the bow from the joints (approximate, native frame).
-  // Violin: its chin end (the endpin) under the jaw — at the neck joint, at the left shoulder's height,
-  // 2 cm forward; its long axis towards the left index knuckle (the neck in the left hand); rolled
-  // G side up. Bow: from the right hand (frog between the thumb and the index knuckle) through the
-  // string line near the bridge (BOW_AIM_S along the violin, BOW_AIM_H above its top) and beyond.
-  function estimateInstrument(P) {
-    const at = (name) => P[J[name]];
-    const right = norm(sub(at("r_shoulder"), at("l_shoulder")));
-    const fwd = norm(cross(UP, right));
-    const chin = add([at("neck")[0], at("neck")[1], at("l_shoulder")[2] - 0.01], mul(fwd, 0.02));
-    const a = norm(sub(at("l_index_mcp"), chin));                 // endpin → scroll
-    const n0 = norm(sub(UP, mul(a, dot(UP, a))));                // top, before the roll
-    const b0 = cross(a, n0);                                      // G side → E side
-    const b = sub(mul(b0, Math.cos(ROLL)), mul(n0, Math.sin(ROLL)));
-    const n = add(mul(b0, Math.sin(ROLL)), mul(n0, Math.cos(ROLL)));
-    const frog = mid(at("r_thumb_ip"), at("r_index_mcp"));
-    const aim = add(add(chin, mul(a, BOW_AIM_S)), mul(n, BOW_AIM_H));
-    const bowDir = norm(sub(aim, frog));
-    return { chin, a, b, n, frog, tip: add(frog, mul(bowDir, BOW_LENGTH)), bowDir };
+  // The props of a frame as the drawing wants them: the violin's endpin (chin) and axes b, a, n (the
+  // columns of its rotation), the bow's frog, tip, direction and its +z (the stick's side); null when the
+  // frame has none (or they are not finite numbers).
+  function axes(q) {
+    const [x, y, z, w] = q;
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)],
+      [2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)],
+      [2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)]];
+  }
+  const finite = (a, n) => Array.isArray(a) && a.length === n && a.every(Number.isFinite);
+  function instrumentOf(frame) {
+    const v = frame && frame.violin, w = frame && frame.bow;
+    if (!v || !w || !finite(v.position, 3) || !finite(v.quaternion, 4) || !finite(w.quaternion, 4) ||
+      !Array.isArray(w.points) || w.points.length !== 2 || !w.points.every((p) => finite(p, 3))) return null;
+    const [b, a, n] = axes(v.quaternion), bz = axes(w.quaternion)[2];
+    const [frog, tip] = w.points;
+    return { chin: v.position, a, b, n, frog, tip, bowDir: norm(sub(tip, frog)), bowUp: bz };
   }
   const onViolin = (v, s, w, h) => add(add(add(v.chin, mul(v.a, s)), mul(v.b, w)), mul(v.n, h));
 
@@ -218,14 +214,15 @@
 
   function drawBow(v, stale) {
     // the stick 19 mm above the hair; the hair is the line nearer the strings
-    const lift = mul(v.n, 0.019);
+    const lift = mul(v.bowUp, 0.019);
     line(v.frog, add(v.frog, mul(v.bowDir, 0.65)), 0.004, stale ? COLORS.stale : COLORS.hair);
     line(add(v.frog, lift), add(v.tip, mul(lift, 0.5)), 0.008, stale ? COLORS.stale : COLORS.stick);
     line(add(v.frog, mul(lift, 0.5)), add(add(v.frog, lift), mul(v.bowDir, -0.06)), 0.018,
       stale ? COLORS.stale : "#2b1a10");  // the frog and the screw behind the hand
   }
 
-  function drawScene(P, codes, stale) {
+  function drawScene(P, frame, stale) {
+    const codes = frame.codes;
     // shadow on the floor
     ctx.lineCap = "round";
     for (let j = 0; j < P.length; j++) {
@@ -251,9 +248,12 @@
         ctx.beginPath(); ctx.arc(s[0], s[1], pixels(r, s[2]), 0, 2 * Math.PI); ctx.fill();
       }]);
     }
-    const v = estimateInstrument(P);
-    items.push([toCam(onViolin(v, 0.2, 0, 0))[2], () => drawViolin(v, codes ? codes[1] : -1, stale)]);
-    items.push([toCam(add(v.frog, mul(v.bowDir, 0.3)))[2], () => drawBow(v, stale)]);
+    const v = instrumentOf(frame);
+    view.props = v ? { endpin: v.chin, frog: v.frog, tip: v.tip } : null;  // what was drawn (for checks)
+    if (v) {
+      items.push([toCam(onViolin(v, 0.2, 0, 0))[2], () => drawViolin(v, codes ? codes[1] : -1, stale)]);
+      items.push([toCam(add(v.frog, mul(v.bowDir, 0.3)))[2], () => drawBow(v, stale)]);
+    }
     items.sort((x, y) => y[0] - x[0]);
     for (const [, draw] of items) draw();
   }
@@ -369,7 +369,7 @@
     drawFloor();
     view.drawn = false;
     if (P) {
-      drawScene(P, state.frame.codes, waiting);
+      drawScene(P, state.frame, waiting);
       view.drawn = !waiting;
     }
     updateReadouts(waiting);
