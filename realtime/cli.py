@@ -43,6 +43,8 @@ from .signals import stop_on_signals
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
+VMC_PORT = 39539  # realtime.osc.VMC_PORT (not imported here: the parser stays light)
+HEIGHT_RANGE_M = (1.40, 2.20)  # --height: a plausible adult (the model's body and the rest pose are adults')
 DEFAULT_HTTP = "127.0.0.1:8765"
 RENDER_FPS = 30  # render's video frames per second
 PREVIEW_INSTALL = ("pip install 'syncviolinist-rt[preview]' "
@@ -86,11 +88,15 @@ def _add_model(p: argparse.ArgumentParser, engine: bool = True) -> None:
 
 
 def _add_output(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--osc", action="append", default=None, metavar="HOST:PORT",
-                   help=f"OSC destination, repeatable (default {DEFAULT_OSC})")
-    p.add_argument("--profile", choices=("frame", "joints"), default="frame",
-                   help="OSC profile (DESIGN.md §9)")
-    p.add_argument("--coords", choices=S.COORD_PRESETS, default="zup", help="coordinate preset")
+    p.add_argument("--osc", action="append", default=None, metavar="HOST:PORT[/PROFILE]",
+                   help=f"OSC destination, repeatable; /frame, /joints or /vmc after it: that destination's "
+                        f"own profile (e.g. 127.0.0.1:39539/vmc; a vmc destination may leave the port out: "
+                        f"{VMC_PORT}) (default {DEFAULT_OSC}, with --profile vmc 127.0.0.1:{VMC_PORT})")
+    p.add_argument("--profile", choices=("frame", "joints", "vmc"), default="frame",
+                   help="OSC profile of the destinations that name none (DESIGN.md §9; default frame)")
+    p.add_argument("--coords", choices=S.COORD_PRESETS, default=None,
+                   help="coordinate preset of the frame and joints destinations (default zup; vmc is always "
+                        "Unity axes)")
     p.add_argument("--rate", type=float, default=None, help="frames per second sent (default: the model fps)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.add_argument("--json-stats", type=Path, default=None, metavar="FILE",
@@ -261,8 +267,7 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
 
     if a.threads < 1:
         raise EngineError(f"--threads must be at least 1, got {a.threads}")
-    if a.height is not None and not 0.5 <= a.height <= 2.5:
-        raise EngineError(f"--height is the avatar's height in metres (0.5–2.5), got {a.height}")
+    check_height(a.height)
     stepper = Stepper(model_path(a.model), threads=a.threads)
     smoother = None
     if not a.no_smooth:
@@ -290,15 +295,33 @@ def make_engine(a, sinks, *, max_lag_s, on_status=None):
                   event_hold=hold, max_lag_s=max_lag_s, pitch=pitch, decoder=decoder, on_status=on_status)
 
 
+def check_height(height: float | None) -> None:
+    """EngineError unless ``height`` (``--height``, metres) is a plausible adult's: :data:`HEIGHT_RANGE_M`."""
+    lo, hi = HEIGHT_RANGE_M
+    if height is not None and not lo <= height <= hi:
+        raise EngineError(f"--height is the avatar's height in metres, an adult's {lo:.2f}–{hi:.2f}, got "
+                          f"{height:g}" + (" (centimetres? give metres, e.g. 1.75)" if height > 100 * lo
+                                           else ""))
+
+
 def make_outputs(a):
     """The OSC output of ``--osc``: a hostname that does not resolve now is an error when it is the only
-    destination (or all are such), else a warning, and it is resolved again every 10 s."""
+    destination (or all are such), else a warning, and it is resolved again every 10 s. Each destination
+    has its own profile (``HOST:PORT/PROFILE``) or ``--profile``; ``--coords`` applies to the frame and
+    joints destinations, so with vmc destinations only (always Unity axes) a ``--coords`` other than unity
+    is an error, not silently ignored."""
     from .osc import RESOLVE_PERIOD_S, Destination, OscError, OscOutput
 
+    default = f"127.0.0.1:{VMC_PORT}" if a.profile == "vmc" else DEFAULT_OSC
     try:
-        dests = [Destination.parse(s, resolve=False) for s in (a.osc or [DEFAULT_OSC])]
+        dests = [Destination.parse(s, resolve=False, profile=a.profile) for s in (a.osc or [default])]
     except OscError as e:
         raise EngineError(str(e)) from e
+    coords = getattr(a, "coords", None)
+    if coords not in (None, "unity") and all((d.profile or a.profile) == "vmc" for d in dests):
+        raise EngineError(f"--coords {coords}: VMC is always in Unity axes (left-handed, y up, z forward, "
+                          "metres) and every destination here is vmc; leave --coords out (or give a frame or "
+                          "joints destination beside it for the preset to apply to)")
     late = [d for d in dests if not d.resolved]
     if late and len(late) == len(dests):
         try:
@@ -309,7 +332,7 @@ def make_outputs(a):
     for d in late:
         LOG.warning(f"OSC destination {d} does not resolve now; trying again every {RESOLVE_PERIOD_S:g} s "
                     "(the other destinations get every frame meanwhile)")
-    return OscOutput(dests, profile=a.profile, coords=a.coords)
+    return OscOutput(dests, profile=a.profile, coords=coords or "zup")
 
 
 def make_viewer(a):

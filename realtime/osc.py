@@ -18,11 +18,26 @@ Per frame, in this order (``frame`` = frame number, ``time`` = media time in s):
   of at most 1200 bytes each (4 bundles: 1148, 1184, 1200, 700 bytes). ``/syncviolin/playing`` is the
   last element of the last bundle (a bundle of its own only if it did not fit), so a receiver that
   handles bundles atomically sees a frame's joints and playing state together.
-- pitch, both profiles, a plain message after the frame's data (when the caller gives it):
+  Profile ``frame`` also sends, right after ``/syncviolin/playing``, the violin and the bow as props
+  (:func:`models.instrument.props`, one estimate from the joints; that module's docstring gives their
+  axes), together in one bundle of 156 bytes (one datagram more a frame, not two):
+  ``/syncviolin/violin i f f×7`` and ``/syncviolin/bow i f f×7`` — frame, time, position x y z (the
+  endpin; the frog), rotation quaternion x y z w, in the coordinate preset (68 and 64 bytes).
+- profile ``vmc`` (the VMC protocol, for humanoid avatars; :class:`VmcEncoder`): ``/VMC/Ext/Root/Pos s f×7``
+  ("root" at the origin, not turned), ``/VMC/Ext/Bone/Pos s f×7`` for each of the 52 bones of
+  :data:`models.humanoid.BONE_NAMES` (Unity ``HumanBodyBones`` names; the local position of the bone's
+  head relative to its parent bone and its local rotation, the Hips relative to the root), the props as
+  trackers ``/VMC/Ext/Tra/Pos s f×7`` ("violin", "bow": world position and rotation), ``/VMC/Ext/OK i`` (1:
+  loaded) and ``/VMC/Ext/T f`` (the media time); in order, in 4 bundles of 1176, 1188, 1196 and 1000
+  bytes; Unity axes whatever ``coords`` (left-handed, y up, z forward, metres; a quaternion (x, y, z, w)
+  of the native frame is (−x, −z, −y, w) there: ``models.skeleton.convert_rotation``). Nothing else goes
+  to a vmc destination. Its port, when the destination names none: :data:`VMC_PORT` (39539).
+- pitch, profiles frame and joints, a plain message after the frame's data (when the caller gives it):
   ``/syncviolin/pitch i f f f`` — frame, time, the heard f0 in Hz (0 when unvoiced), the pitch
   tracker's confidence 0…1 (:mod:`realtime.pitch`; 44 bytes).
-- events, both profiles, plain messages after the frame's data, only when the value changes (the engine's
-  held value, :mod:`realtime.events`: a new bow direction or string once it has held a few frames):
+- events, profiles frame and joints, plain messages after the frame's data, only when the value changes
+  (the engine's held value, :mod:`realtime.events`: a new bow direction or string once it has held a few
+  frames):
   ``/syncviolin/event/bow i f s`` — frame, time, "up" | "down" (none when the bow stops);
   ``/syncviolin/event/string i f s`` — frame, time, "E" | "A" | "D" | "G" (none for "none");
   ``/syncviolin/event/note i f`` — frame, time of an onset (sent when the caller says so).
@@ -39,7 +54,11 @@ since it began failing); entries that would not fit in the datagram are left out
 The first four arguments are as they were before the others were added.
 
 Joint coordinates follow the coordinate preset (``models.skeleton.convert_coords``): ``zup`` native metres,
-``unity`` (x, z, y) metres, ``unreal`` 100·(y, x, z) centimetres.
+``unity`` (x, z, y) metres, ``unreal`` 100·(y, x, z) centimetres; the props' rotations likewise
+(``models.skeleton.convert_rotation``: unity (−x, −z, −y, w), unreal (−y, −x, −z, w)).
+
+Destinations: ``HOST:PORT`` or ``HOST:PORT/PROFILE`` (:meth:`Destination.parse`), each with its own profile
+or the output's default.
 
 Input (the project's receivers, ``syncviolin listen`` and ``syncviolin view``): :func:`decode_datagram` reads
 one datagram strictly (OSC 1.0 messages and bundles, bundles nested at most :data:`MAX_BUNDLE_DEPTH` deep,
@@ -65,11 +84,15 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from models import humanoid as HU
+from models import instrument as INS
 from models.labels import CLASSES, HEADS, N_CLASSES, NONE
-from models.skeleton import COORD_PRESETS, N_JOINTS, NAMES, convert_coords
+from models.skeleton import COORD_PRESETS, N_JOINTS, NAMES, convert_coords, convert_rotation
 
 MAX_DATAGRAM = 1200  # bytes, every datagram (DESIGN.md §9)
-PROFILES = ("frame", "joints")
+PROFILES = ("frame", "joints")  # the profiles of the joints (FrameEncoder)
+ALL_PROFILES = PROFILES + ("vmc",)  # … and VMC's humanoid bones (VmcEncoder)
+VMC_PORT = 39539  # a vmc destination's port when it names none (the VMC protocol's default)
 IMMEDIATELY = 1  # OSC time tag "immediately"
 
 ADDR_JOINTS = "/syncviolin/joints"
@@ -81,6 +104,14 @@ ADDR_EVENT_STRING = "/syncviolin/event/string"
 ADDR_EVENT_NOTE = "/syncviolin/event/note"
 ADDR_STATUS = "/syncviolin/status"
 ADDR_PITCH = "/syncviolin/pitch"
+ADDR_VIOLIN = "/syncviolin/violin"
+ADDR_BOW = "/syncviolin/bow"
+ADDR_VMC_ROOT = "/VMC/Ext/Root/Pos"
+ADDR_VMC_BONE = "/VMC/Ext/Bone/Pos"
+ADDR_VMC_TRACKER = "/VMC/Ext/Tra/Pos"
+ADDR_VMC_OK = "/VMC/Ext/OK"
+ADDR_VMC_TIME = "/VMC/Ext/T"
+VMC_TRACKERS = ("violin", "bow")  # the props' tracker names, in the order sent
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 _BUNDLE_HEAD = b"#bundle\0"
@@ -189,7 +220,8 @@ class FrameEncoder:
 
     def __init__(self, profile: str = "frame", coords: str = "zup") -> None:
         if profile not in PROFILES:
-            raise OscError(f"unknown OSC profile {profile!r}; expected one of {PROFILES}")
+            raise OscError(f"unknown OSC profile {profile!r} for the joints; expected one of {PROFILES} "
+                           "(vmc: VmcEncoder)")
         if coords not in COORD_PRESETS:
             raise OscError(f"unknown coordinate preset {coords!r}; expected one of {COORD_PRESETS}")
         self.profile, self.coords = profile, coords
@@ -197,6 +229,11 @@ class FrameEncoder:
         self._joints_head = _osc_string(ADDR_JOINTS, "address") + _pad(b",if" + b"f" * (3 * N_JOINTS))
         _check_size(self._joints_head + bytes(4 * (2 + 3 * N_JOINTS)), "OSC message /syncviolin/joints")
         self._vals = np.zeros((N_JOINTS, 3), ">f4")  # a frame's coordinates, big-endian float32
+        self._violin_head = _osc_string(ADDR_VIOLIN, "address") + _pad(b",if" + b"f" * 7)
+        self._bow_head = _osc_string(ADDR_BOW, "address") + _pad(b",if" + b"f" * 7)
+        n_violin, n_bow = len(self._violin_head) + 36, len(self._bow_head) + 36  # i f f×7: 36 bytes
+        self._props_head = _BUNDLE_HEAD + struct.pack(">Qi", IMMEDIATELY, n_violin)
+        self._bow_size = struct.pack(">i", n_bow)
         if profile == "joints":
             self._layout_joint_bundles()
 
@@ -234,20 +271,114 @@ class FrameEncoder:
         c, p = _check_frame(joints, codes, confidence)
         return self.encode_checked(frame, time_s, joints, c, p)
 
+    def props(self, frame: int, time_s: float, props: INS.Props) -> list[bytes]:
+        """``/syncviolin/violin i f f×7`` and ``/syncviolin/bow i f f×7`` of frame 0 of ``props``: frame,
+        time, position x y z, rotation quaternion x y z w, in this encoder's coordinate preset."""
+        out = []
+        for head, pos, rot in ((self._violin_head, props.violin_position, props.violin_rotation),
+                               (self._bow_head, props.bow_position, props.bow_rotation)):
+            xyz = convert_coords(pos[0], self.coords)  # unreal: centimetres
+            q = convert_rotation(rot[0], self.coords)
+            out.append(head + struct.pack(">if7f", frame, time_s, *xyz.tolist(), *q.tolist()))
+        return out
+
     def encode_checked(self, frame: int, time_s: float, joints: np.ndarray, c: list[int],
-                       p: list[float]) -> list[bytes]:
-        """:meth:`encode` of a frame already checked by ``_check_frame`` (codes and confidences as lists)."""
+                       p: list[float], props: INS.Props | None = None) -> list[bytes]:
+        """:meth:`encode` of a frame already checked by ``_check_frame`` (codes and confidences as lists);
+        ``props``: the frame's :func:`models.instrument.props` (estimated here when not given; the frame
+        profile sends them)."""
         vals = self._vals
         vals[...] = convert_coords(joints, self.coords)
         playing = self.playing(frame, time_s, c, p)
         if self.profile == "frame":
-            return [self._joints_head + struct.pack(">if", frame, time_s) + vals.tobytes(), playing]
+            violin, bow = self.props(frame, time_s, INS.props(joints) if props is None else props)
+            return [self._joints_head + struct.pack(">if", frame, time_s) + vals.tobytes(), playing,
+                    self._props_head + violin + self._bow_size + bow]  # one bundle: violin, bow
         buf = self._template.copy()
         buf[self._dst] = np.frombuffer(vals.tobytes(), dtype=np.uint8)
         buf[self._playing_at:self._playing_at + len(playing)] = np.frombuffer(playing, dtype=np.uint8)
         data = buf.tobytes()
         starts = [0] + self._ends[:-1]
         return [data[s:e] for s, e in zip(starts, self._ends, strict=True)]
+
+
+# native → Unity axes as matrices on row vectors: positions (x, y, z) → (x, z, y); quaternions
+# (x, y, z, w) → (−x, −z, −y, w) (models.skeleton.convert_coords / convert_rotation, preset "unity")
+_UNITY_POS = np.eye(3)[:, [0, 2, 1]]
+_UNITY_ROT = np.eye(4)[:, [0, 2, 1, 3]] * np.array([-1.0, -1.0, -1.0, 1.0])
+_ONES4 = np.ones((4, 1))
+_UNITY_POSE = np.zeros((7, 7))  # a row (position, quaternion) at once
+_UNITY_POSE[:3, :3], _UNITY_POSE[3:, 3:] = _UNITY_POS, _UNITY_ROT
+
+
+class VmcEncoder:
+    """The per-frame datagrams of the ``vmc`` profile (module docstring), their layout fixed once: bundles of
+    ``/VMC/Ext/Root/Pos``, the 52 ``/VMC/Ext/Bone/Pos``, the two ``/VMC/Ext/Tra/Pos`` (violin, bow), then
+    ``/VMC/Ext/OK`` and ``/VMC/Ext/T``, each bundle ≤ :data:`MAX_DATAGRAM` bytes; per frame only the floats
+    change. Unity axes (``models.skeleton.convert_coords`` / ``convert_rotation`` preset ``unity``:
+    left-handed, y up, z forward, metres). Quaternion signs are kept continuous from frame to frame (the same
+    rotations; a receiver that interpolates takes the short way)."""
+
+    names: tuple[str, ...] = ("root", *HU.BONE_NAMES, *VMC_TRACKERS)
+
+    def __init__(self) -> None:
+        heads = [(ADDR_VMC_ROOT, "root")] + [(ADDR_VMC_BONE, n) for n in HU.BONE_NAMES] + \
+            [(ADDR_VMC_TRACKER, n) for n in VMC_TRACKERS]
+        placeholders = [encode_message(a, [n, *[0.0] * 7]) for a, n in heads]
+        placeholders += [encode_message(ADDR_VMC_OK, [1]), encode_message(ADDR_VMC_TIME, [0.0])]
+        bundles = pack_bundles(placeholders)
+        dst: list[int] = []  # byte offsets of the 7 floats of each pose message, in order
+        self._ends: list[int] = []
+        k, off = 0, 0
+        for b in bundles:
+            pos = len(_BUNDLE_HEAD) + 8
+            while pos < len(b):
+                n = struct.unpack(">i", b[pos:pos + 4])[0]
+                end = off + pos + 4 + n  # the message's end: its floats are its last bytes
+                if k < len(heads):
+                    dst.extend(range(end - 28, end))
+                elif k == len(heads) + 1:
+                    self._time_at = end - 4
+                k += 1
+                pos += 4 + n
+            off += len(b)
+            self._ends.append(off)
+        self._template = np.frombuffer(b"".join(bundles), dtype=np.uint8)
+        self._dst = np.array(dst, dtype=np.intp)
+        self._vals = np.zeros((len(heads), 7), ">f4")
+        self._native = np.zeros((len(heads), 7))  # position, quaternion of each pose message, native frame
+        self._native[0, 6] = 1.0  # the root: at the origin, not turned
+        self._work = np.zeros((len(heads), 7))
+        self._prev = np.zeros((len(heads), 4))
+        self._starts = [0] + self._ends[:-1]
+        self.sizes = [len(b) for b in bundles]
+
+    def reset(self) -> None:
+        """A new stream: quaternion signs start again from w ≥ 0."""
+        self._prev[:] = 0.0
+
+    def encode(self, time_s: float, bones: HU.BoneLocals, props: INS.Props) -> list[bytes]:
+        """The bundles of one frame: ``bones`` of :func:`models.humanoid.bone_locals` and ``props`` of
+        :func:`models.instrument.props` (frame 0 of each, native frame), ``time_s`` the media time."""
+        n, nb = self._native, HU.N_BONES
+        n[1:nb + 1, :3], n[1:nb + 1, 3:] = bones.positions[0], bones.rotations[0]
+        n[nb + 1, :3], n[nb + 1, 3:] = props.violin_position[0], props.violin_rotation[0]
+        n[nb + 2, :3], n[nb + 2, 3:] = props.bow_position[0], props.bow_rotation[0]
+        w = self._work
+        np.matmul(n, _UNITY_POSE, out=w)  # native → Unity axes (convert_coords, convert_rotation "unity")
+        q = w[:, 3:]
+        q *= np.where((q * self._prev) @ _ONES4 < 0.0, -1.0, 1.0)  # (55, 1): signs continuous
+        self._prev[...] = q
+        self._vals[...] = w
+        buf = self._template.copy()
+        buf[self._dst] = self._vals.view(np.uint8).ravel()
+        buf[self._time_at:self._time_at + 4] = np.frombuffer(struct.pack(">f", time_s), dtype=np.uint8)
+        data = buf.tobytes()
+        return [data[s:e] for s, e in zip(self._starts, self._ends, strict=True)]
+
+    def encode_joints(self, time_s: float, joints: np.ndarray) -> list[bytes]:
+        """:meth:`encode` from one frame's joints (75, 3) native metres: retargeted, the props estimated."""
+        return self.encode(time_s, HU.bone_locals(joints), INS.props(joints))
 
 
 @lru_cache(maxsize=8)
@@ -336,23 +467,42 @@ def _is_literal(host: str) -> bool:
 @dataclass(frozen=True)
 class Destination:
     """A UDP receiver: ``host``, ``port``, address ``family``, the ``sockaddr`` to send to (``family`` 0 and
-    ``sockaddr`` ``()`` while a hostname is not resolved: see :meth:`parse`)."""
+    ``sockaddr`` ``()`` while a hostname is not resolved: see :meth:`parse`), and the ``profile`` it gets
+    (None: the output's default, ``--profile``)."""
 
     host: str
     port: int
     family: int
     sockaddr: tuple
+    profile: str | None = None
 
     @classmethod
-    def parse(cls, spec: str, resolve: bool = True) -> Destination:
-        """``"HOST:PORT"`` (IPv6 as ``"[::1]:9000"``) → a Destination, resolved now; :class:`OscError` if the
-        text is not one, or (``resolve``) the host does not resolve. ``resolve`` False: a hostname that does
-        not resolve gives an unresolved Destination instead (:attr:`resolved` False), for
-        :class:`OscOutput` to resolve later."""
+    def parse(cls, spec: str, resolve: bool = True, profile: str | None = None) -> Destination:
+        """``"HOST:PORT"`` (IPv6 as ``"[::1]:9000"``), optionally followed by ``/PROFILE`` (``frame``,
+        ``joints``, ``vmc``: this destination's profile, e.g. ``127.0.0.1:39539/vmc``, ``[::1]:9000/frame``)
+        → a Destination, resolved now. The port may be left out for a vmc destination (``HOST/vmc``, or
+        ``HOST`` when ``profile``, the default profile, is vmc): :data:`VMC_PORT`. A hostname never holds a
+        "/", so the last "/" always starts the profile. :class:`OscError` if the text is not one, or
+        (``resolve``) the host does not resolve. ``resolve`` False: a hostname that does not resolve gives an
+        unresolved Destination instead (:attr:`resolved` False), for :class:`OscOutput` to resolve later."""
         text = spec.strip()
-        host, sep, port_text = text.rpartition(":")
+        own: str | None = None
+        if "/" in text:
+            text, _, own = text.rpartition("/")
+            if own not in ALL_PROFILES:
+                raise OscError(f"expected an OSC destination's profile after '/' to be one of "
+                               f"{', '.join(ALL_PROFILES)}, got {own!r} in {spec!r}")
+        effective = own or profile
+        if (text.startswith("[") and text.endswith("]")) or (text and ":" not in text):
+            if effective != "vmc":
+                raise OscError(f"expected an OSC destination HOST:PORT (e.g. 127.0.0.1:9000; the port may "
+                               f"be left out only for vmc, e.g. 127.0.0.1/vmc), got {spec!r}")
+            host, sep, port_text = text, ":", str(VMC_PORT)
+        else:
+            host, sep, port_text = text.rpartition(":")
         if not sep or not host or not port_text:
-            raise OscError(f"expected an OSC destination HOST:PORT (e.g. 127.0.0.1:9000), got {spec!r}")
+            raise OscError(f"expected an OSC destination HOST:PORT or HOST:PORT/PROFILE (e.g. "
+                           f"127.0.0.1:9000, 127.0.0.1:39539/vmc), got {spec!r}")
         if host.startswith("[") and host.endswith("]"):
             host = host[1:-1]
         elif ":" in host:
@@ -365,11 +515,11 @@ class Destination:
         if not 1 <= port <= 65535:
             raise OscError(f"expected the port of OSC destination {spec!r} in 1..65535, got {port}")
         try:
-            return cls(host, port, 0, ()).resolve()
+            return cls(host, port, 0, (), own).resolve()
         except OscError:
             if resolve or _is_literal(host) or not host.strip():
                 raise
-            return cls(host, port, 0, ())
+            return cls(host, port, 0, (), own)
 
     def resolve(self) -> Destination:
         """This destination with its host resolved now (a blocking DNS lookup for a hostname);
@@ -380,7 +530,7 @@ class Destination:
             raise OscError(f"could not resolve the host of OSC destination {str(self)!r}: {e}") from None
         for family, _, _, _, sockaddr in infos:
             if family in (socket.AF_INET, socket.AF_INET6):
-                return Destination(self.host, self.port, int(family), tuple(sockaddr))
+                return Destination(self.host, self.port, int(family), tuple(sockaddr), self.profile)
         raise OscError(f"expected an IPv4 or IPv6 host for OSC destination {str(self)!r}, got {self.host!r}")
 
     @property
@@ -491,14 +641,37 @@ class OscOutput:
     destinations), ``send_errors``, ``max_datagram`` (bytes), ``last_error`` (text, "" if none),
     ``failing`` (how many destinations fail now), ``destinations`` (:meth:`DestinationLink.to_json` each).
     An empty destination list is allowed: nothing is sent. Use as a context manager or call :meth:`close`.
+
+    Profiles: each destination gets its own (:attr:`Destination.profile`), else ``profile``; one run may mix
+    them (VMC to an avatar app, ``frame`` to TouchDesigner). ``coords`` is the preset of the ``frame`` and
+    ``joints`` destinations; ``vmc`` is always in Unity axes. A frame is retargeted
+    (:func:`models.humanoid.bone_locals`) once when a destination is vmc, never otherwise, and the props
+    (:func:`models.instrument.props`) estimated once when one is vmc or frame; both kernels are run once
+    here, so their compiling or cache loading never lands on the first frame. vmc destinations get only
+    the VMC messages (no pitch, events or status).
     """
 
     def __init__(self, destinations: list[Destination], profile: str = "frame", coords: str = "zup",
                  resolve_period_s: float | None = RESOLVE_PERIOD_S) -> None:
-        self.encoder = FrameEncoder(profile, coords)
+        if profile not in ALL_PROFILES:
+            raise OscError(f"unknown OSC profile {profile!r}; expected one of {ALL_PROFILES}")
         self.profile, self.coords = profile, coords
         self.destinations = list(destinations)
         self.links = [DestinationLink(d) for d in self.destinations]
+        # the destinations by profile (each destination's own, else ``profile``), in the order first named
+        self.groups: dict[str, list[DestinationLink]] = {}
+        for link in self.links:
+            self.groups.setdefault(link.dest.profile or profile, []).append(link)
+        if not self.links:  # nothing to send to: the frames are still encoded (and checked)
+            self.groups[profile] = []
+        self.encoders: dict[str, FrameEncoder] = {
+            p: FrameEncoder(p, coords) for p in self.groups if p in PROFILES}
+        self.vmc = VmcEncoder() if "vmc" in self.groups else None
+        if self.vmc is not None:
+            HU.warm_up()  # the retargeting kernel compiled or loaded now, not on the first frame
+        if self.vmc is not None or "frame" in self.encoders:
+            INS.props(HU.rest_skeleton().positions)  # … and the props' kernel
+        self._syncviolin = [k for k in self.links if (k.dest.profile or profile) != "vmc"]
         self._lock = threading.Lock()  # the refresh's: routes are replaced, retired sockets closed
         self._retired: list[socket.socket] = []  # sockets replaced: closed at the next refresh
         self._closed = False
@@ -577,14 +750,14 @@ class OscOutput:
                     link.last_error = f"refresh {type(e).__name__}: {e}"
 
     # ------------------------------------------------------------ sending
-    def _send(self, datagrams: list[bytes]) -> None:
+    def _send(self, datagrams: list[bytes], links: list[DestinationLink]) -> None:
         for d in datagrams:
             n = len(d)
             if n > MAX_DATAGRAM:  # cannot happen by construction; never send one
                 raise OscError(f"an OSC datagram of {n} bytes; expected at most {MAX_DATAGRAM}")
             if n > self._max_datagram:
                 self._max_datagram = n
-        for link in self.links:
+        for link in links:
             route = link.route
             if route is None:
                 link.failed("unresolved", f"unresolved {link.name}: the host does not resolve (yet)",
@@ -625,20 +798,27 @@ class OscOutput:
         then bow/string events where the codes changed — or, given ``held`` (4 ints, the engine's held
         codes, :mod:`realtime.events`), where those changed — and the note event when ``onset``."""
         c, p = _check_frame(joints, codes, confidence)
-        datagrams = self.encoder.encode_checked(frame, time_s, joints, c, p)
+        props = INS.props(joints) if self.vmc is not None or "frame" in self.encoders else None
+        extra: list[bytes] = []
         if pitch is not None:
-            datagrams.append(pitch_datagram(frame, time_s, *pitch))
+            extra.append(pitch_datagram(frame, time_s, *pitch))
         e = c if held is None else held
         if e != self._prev_codes:
-            datagrams += event_datagrams(self._prev_codes, e, frame, time_s)
+            extra += event_datagrams(self._prev_codes, e, frame, time_s)
             self._prev_codes = e
         if onset:
-            datagrams.append(note_datagram(frame, time_s))
-        self._send(datagrams)
+            extra.append(note_datagram(frame, time_s))
+        for profile, links in self.groups.items():
+            if profile == "vmc":
+                assert self.vmc is not None and props is not None
+                datagrams = self.vmc.encode(time_s, HU.bone_locals(joints), props)  # retargeted once a frame
+            else:
+                datagrams = self.encoders[profile].encode_checked(frame, time_s, joints, c, p, props) + extra
+            self._send(datagrams, links)
 
     def send_note_onset(self, frame: int, time_s: float) -> None:
         """Send ``/syncviolin/event/note``: an onset at ``frame``, media time ``time_s`` s."""
-        self._send([note_datagram(frame, time_s)])
+        self._send([note_datagram(frame, time_s)], self._syncviolin)
 
     def send_status(self, fps: float, p50_ms: float, p99_ms: float, dropped: int, *, uptime_s: float = 0.0,
                     input_state: str = "running", bad_blocks: int = 0) -> None:
@@ -649,11 +829,13 @@ class OscOutput:
         self._send([status_datagram(fps, p50_ms, p99_ms, dropped, uptime_s, input_state, bad_blocks,
                                     sum(k.error_count for k in self.links),
                                     sum(k.failing(now) for k in self.links),
-                                    [k.compact(now) for k in self.links])])
+                                    [k.compact(now) for k in self.links])], self._syncviolin)
 
     def reset(self) -> None:
         """Forget the previous frame's codes: the next frame starts a new stream (its events are sent)."""
         self._prev_codes = None
+        if self.vmc is not None:
+            self.vmc.reset()
 
     def close(self) -> None:
         """Stop the refresh thread and close the sockets; later sends are counted as errors."""
@@ -893,7 +1075,10 @@ EXPECTED: dict[str, tuple[str, str, str]] = {
     ADDR_EVENT_BOW: (",ifs", "i f s", "frame, time, up | down"),
     ADDR_EVENT_STRING: (",ifs", "i f s", "frame, time, E | A | D | G"),
     ADDR_EVENT_NOTE: (",if", "i f", "frame, time"),
+    ADDR_VIOLIN: (",if" + "f" * 7, "i f f×7", "frame, time, position x y z, quaternion x y z w"),
+    ADDR_BOW: (",if" + "f" * 7, "i f f×7", "frame, time, position x y z, quaternion x y z w"),
 }
+QUATERNION_TOLERANCE = 1e-3  # a prop's quaternion: unit length within this (float32 on the wire: ~1e-7)
 _JOINT_EXPECTED = (",fff", "f f f", "x y z")
 _EVENT_VALUES = {ADDR_EVENT_BOW: tuple(c for c in CLASSES["bow"] if c != "none"),
                  ADDR_EVENT_STRING: tuple(c for c in CLASSES["string"] if c != "none")}
@@ -921,11 +1106,11 @@ def check_message(msg: Message) -> bool:
 
     Returns True for a message of ours that is right, False for another address (not ours to check: a
     receiver ignores it). Raises :class:`OscDecodeError` for one of ours with other type tags (arguments of
-    another count or type), a negative frame number, a time, joint coordinate, confidence or f0 that is
-    NaN or infinite, a code outside its head's classes, an f0 outside 0…1e6 Hz or a pitch confidence
-    outside 0…1, or an event value that is not one of its classes. ``/syncviolin/status`` may carry NaN
-    latencies (none measured yet); its counters must be ≥ 0, its uptime finite and ≥ 0, its input state
-    lowercase letters.
+    another count or type), a negative frame number, a time, joint coordinate, prop pose, confidence or
+    f0 that is NaN or infinite, a prop's quaternion that is not of unit length, a code outside its head's
+    classes, an f0 outside 0…1e6 Hz or a pitch confidence outside 0…1, or an event value that is not one
+    of its classes. ``/syncviolin/status`` may carry NaN latencies (none measured yet); its counters must be
+    ≥ 0, its uptime finite and ≥ 0, its input state lowercase letters.
     """
     address, tags, args = msg
     if address.startswith(ADDR_JOINT):
@@ -959,6 +1144,12 @@ def check_message(msg: Message) -> bool:
         if not (math.isfinite(f0) and 0.0 <= f0 < 1e6 and math.isfinite(conf) and 0.0 <= conf <= 1.0):
             raise OscDecodeError(f"{address}: expected an f0 in 0…1e6 Hz (0: unvoiced) and a confidence "
                                  f"in 0…1, got {f0!r} Hz, {conf!r}")
+    elif address in (ADDR_VIOLIN, ADDR_BOW):
+        _finite(address, args[2:], "position and quaternion")
+        norm = math.sqrt(sum(v * v for v in args[5:9]))
+        if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+            raise OscDecodeError(f"{address}: expected a unit quaternion x y z w (length 1 within "
+                                 f"{QUATERNION_TOLERANCE:g}), got length {norm:.6g}")
     elif address in _EVENT_VALUES and args[2] not in _EVENT_VALUES[address]:
         raise OscDecodeError(f"{address}: expected one of {_EVENT_VALUES[address]}, got {_short(args[2])}")
     return True

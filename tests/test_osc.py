@@ -143,7 +143,8 @@ def test_pack_bundles_keeps_order_and_the_size_limit():
 def test_frame_profile_datagrams(frame_data):
     joints, codes, conf = frame_data
     d = osc.datagrams_for_frame(1234, 20.5, joints, codes, conf, profile="frame")
-    assert [len(x) for x in d] == [1160, 72]  # 20 address + 232 type tags + 4·227 ; 20 + 12 + 40
+    # 20 address + 232 type tags + 4·227 ; 20 + 12 + 40 ; the props: 20 (16) + 12 + 4·9
+    assert [len(x) for x in d] == [1160, 72, 156]  # the props: one bundle, 16 + 4 + 68 + 4 + 64
     j, p = OscMessage(d[0]), OscMessage(d[1])
     assert j.address == "/syncviolin/joints" and type_tags(d[0]) == [",if" + "f" * 225]
     assert j.params[:2] == [1234, 20.5]
@@ -179,14 +180,17 @@ def test_pitch_datagram():
     assert d == osc.encode_message("/syncviolin/pitch", [1234, 20.5, 440.25, 0.875])
 
 
-@pytest.mark.parametrize("profile, n_data", [("frame", 2), ("joints", 4)])
+@pytest.mark.parametrize("profile, n_data", [("frame", 3), ("joints", 4)])
 def test_pitch_comes_after_the_frame_data_before_its_events(receiver, frame_data, profile, n_data):
     joints, codes, conf = frame_data
     with OscOutput([receiver.dest], profile=profile) as out:
         out.send_frame(12, 0.2, joints, codes, conf, onset=True, pitch=(587.5, 0.75))
         grams = receiver.take(n_data + 4)
     addrs = [[m.address for m in messages(g)] for g in grams]
-    assert addrs[n_data - 1][-1] == "/syncviolin/playing"  # frame: its own message; joints: the last bundle's
+    # frame: its own message, then the props; joints: the last bundle's
+    assert [a for g in addrs[:n_data] for a in g][-3 if profile == "frame" else -1] == "/syncviolin/playing"
+    if profile == "frame":
+        assert addrs[2] == ["/syncviolin/violin", "/syncviolin/bow"] and OscBundle.dgram_is_bundle(grams[2])
     assert addrs[n_data:] == [["/syncviolin/pitch"], ["/syncviolin/event/bow"], ["/syncviolin/event/string"],
                               ["/syncviolin/event/note"]]
     assert not OscBundle.dgram_is_bundle(grams[n_data])  # a plain message in both profiles
@@ -294,9 +298,11 @@ def test_a_frame_in_order_then_note_and_status(receiver, frame_data):
         out.send_frame(10, 0.25, joints, codes, conf)
         out.send_note_onset(10, 0.25)
         out.send_status(59.75, 2.5, 7.25, 4, uptime_s=12.5, bad_blocks=3)
-        grams = receiver.take(6)
-        assert out.stats["datagrams"] == 6 and out.stats["send_errors"] == 0
+        grams = receiver.take(7)
+        assert out.stats["datagrams"] == 7 and out.stats["send_errors"] == 0
         assert out.stats["max_datagram"] == 1160 and out.stats["bytes"] == sum(map(len, grams))
+    assert [m.address for m in messages(grams[2])] == ["/syncviolin/violin", "/syncviolin/bow"]
+    del grams[2]
     msgs = [OscMessage(g) for g in grams]
     assert [m.address for m in msgs] == ["/syncviolin/joints", "/syncviolin/playing",
                                          "/syncviolin/event/bow", "/syncviolin/event/string",
@@ -384,7 +390,7 @@ def test_nobody_listening_never_raises(frame_data):
                 out.send_status(60.0, 1.0, 2.0, 0)
         st = out.stats
     # UDP may drop silently or report ICMP port unreachable as ECONNREFUSED: either way counted
-    assert st["datagrams"] + st["send_errors"] == 300 * 2 + 2 + 5
+    assert st["datagrams"] + st["send_errors"] == 300 * 3 + 2 + 5
 
 
 class FailingSocket:
@@ -423,7 +429,7 @@ def test_send_errors_are_counted_not_raised(monkeypatch, frame_data):
     for k in range(10):
         out.send_frame(k, k / 60, joints, codes, conf)
     st = out.stats
-    assert st["send_errors"] + st["datagrams"] == 10 * 2 + 2 and st["send_errors"] > st["datagrams"] > 0
+    assert st["send_errors"] + st["datagrams"] == 10 * 3 + 2 and st["send_errors"] > st["datagrams"] > 0
     assert st["last_error"].startswith("127.0.0.1:9000: E")
 
 

@@ -141,7 +141,7 @@ def test_an_unroutable_destination_beside_a_good_one(frame_data):
         out.close()
         a.close()
     assert a.frames() == list(range(50))
-    n = 50 * 2 + 2 + 1  # joints and playing per frame, the first frame's bow and string events, the status
+    n = 50 * 3 + 2 + 1  # joints, playing, props a frame, the first frame's bow and string events, the status
     assert bad.errors == {"ENETUNREACH": n} and bad.sent == 0 and fake.sends == n
     assert good.error_count == 0 and good.sent == n
     assert a.statuses()[-1][9].split(" ")[1].startswith(f"203.0.113.7:9000={n - 1}!ENETUNREACH:")
@@ -186,7 +186,7 @@ def test_an_unroutable_destination_in_a_network_without_routes(tmp_path):
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     good, bad = res["stats"]["destinations"]
-    n = 40 * 2 + 2  # joints and playing per frame, the first frame's bow and string events
+    n = 40 * 3 + 2  # joints, playing and the props per frame, the first frame's bow and string events
     assert res["received"] == n and good["sent"] == n and good["errors"] == 0
     assert bad["errors_by_kind"] == {"ENETUNREACH": n} and bad["sent"] == 0 and bad["failing"]
 
@@ -211,7 +211,7 @@ def test_a_hostname_that_resolves_late_then_moves_then_stops(monkeypatch, frame_
     good, link = out.links
     try:
         send(out, frame_data, range(10), pause=0.0)
-        assert link.errors == {"unresolved": 22} and link.sent == 0 and link.failing()  # 2: first events
+        assert link.errors == {"unresolved": 32} and link.sent == 0 and link.failing()  # 2: first events
         out.refresh()  # still nothing
         assert link.resolve_failures == 1 and link.route is None
         answer["addr"] = ("127.0.0.1", a.port)  # resolves now, to a's address
@@ -231,7 +231,7 @@ def test_a_hostname_that_resolves_late_then_moves_then_stops(monkeypatch, frame_
     assert good.error_count == 0
     assert a.frames() == list(range(10)) + sorted(2 * list(range(10, 20))) + list(range(20, 40))
     assert b.frames() == list(range(20, 40))
-    assert link.errors == {"unresolved": 22} and link.sent == 30 * 2
+    assert link.errors == {"unresolved": 32} and link.sent == 30 * 3
 
 
 def test_the_refresh_thread_finds_a_hostname_without_the_send_waiting(monkeypatch, frame_data):

@@ -120,7 +120,7 @@ def test_capture_keeps_the_good_frames_between_bad_ones():
     for f in range(40):
         np.testing.assert_allclose(z["joints"][f], pose(f), atol=1e-6)
     np.testing.assert_array_equal(z["pitch_hz"], np.float32(440 + np.arange(40)))
-    assert cap.bad_datagrams == 40 * 3 and cap.stats()["bad_datagrams"] == 120
+    assert cap.bad_datagrams == 40 * 4 and cap.stats()["bad_datagrams"] == 160  # 4 datagrams a frame
     assert len(lines) == 5  # the first few reasons, once each
 
 
@@ -289,7 +289,7 @@ def test_sigterm_writes_everything(tmp_path, sig):
     z = np.load(out)
     np.testing.assert_array_equal(z["frame"], np.arange(120))
     assert z["received"].all() and "Traceback" not in err
-    assert "syncviolin listen: 120 frames, 362 datagrams, bad_datagrams 2, checkpoints 0" in err
+    assert "syncviolin listen: 120 frames, 482 datagrams, bad_datagrams 2, checkpoints 0" in err
     assert f"syncviolin listen: 120 frames → {out}" in err
 
 
@@ -346,7 +346,7 @@ def test_an_error_while_recording_writes_what_arrived(tmp_path, monkeypatch, cap
     t.join(20)
     assert "fault in the receiver" in str(res.get("error"))
     z = np.load(out)
-    np.testing.assert_array_equal(z["frame"], np.arange(67))  # 3 datagrams a frame: 199 fed, 67 joints
+    np.testing.assert_array_equal(z["frame"], np.arange(50))  # 4 datagrams a frame: 199 fed, 50 joints
     assert "everything received is in" in capsys.readouterr().err
 
 
