@@ -1,6 +1,8 @@
 """``syncviolin bench``: the engine's speed and latency on this machine, measured.
 
-Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
+Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``. Every run measures the pitch
+tracker's, the fingering decoder's and the vmc profile's own cost per frame (``vmc``: retargeting, the
+props and encoding the VMC bundles, p50/p99 µs and the share of real time), then:
 
 1. *step cost*: the model alone, one frame per call, one onnxruntime thread
    (p50/p99 per frame);
@@ -13,8 +15,9 @@ Prints and writes ``bench.json`` and ``latency_histogram.png`` to ``--out``:
    time, with the OSC going to a local receiver that sleeps between
    datagrams (as Unity's, TouchDesigner's and Pd's do); beside it, passes
    taken in turn with the same one sent to a receiver that polls (never
-   sleeps) and with no OSC at all. Waking a sleeping process on another CPU
-   is work the sender's CPU does once per frame (on a virtual machine an
+   sleeps), with no OSC at all, and with a vmc destination beside the frame
+   one (what driving an avatar adds). Waking a sleeping process on another
+   CPU is work the sender's CPU does once per frame (on a virtual machine an
    expensive one); the difference between the first two passes is that cost;
 4. *concurrent streams*: N independent engine processes (one thread each),
    loaded first and then replaying in real time together; N is doubled,
@@ -48,6 +51,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -126,10 +130,13 @@ def _engine(model: Path, sinks, *, threads: int, max_lag_s):
     return Engine(st, sinks, smoother=joint_filter(st.fps), max_lag_s=max_lag_s)
 
 
-def _osc_sink(port: int):
+def _osc_sink(port: int, vmc: bool = False):
+    """The frame profile to the local receiver on ``port`` (with ``vmc``: and the vmc profile to it too)."""
     from .osc import Destination, OscOutput, OscSink
 
-    out = OscOutput([Destination.parse(f"127.0.0.1:{port}")], profile="frame", coords="zup")
+    dests = [Destination.parse(f"127.0.0.1:{port}")] + ([Destination.parse(f"127.0.0.1:{port}/vmc")] if vmc
+                                                        else [])
+    out = OscOutput(dests, profile="frame", coords="zup")
     return out, OscSink(out)
 
 
@@ -192,6 +199,48 @@ def decoder_cost(stepper, seconds: float = 10.0) -> dict:
             "decoded_share": round(dec.decoded / max(len(us), 1), 3)}
 
 
+def vmc_cost(stepper, seconds: float = 10.0) -> dict:
+    """µs per frame of what a vmc destination adds (p50, p99 over the frames the engine gives for the demo's
+    first ``seconds``, one frame at a time as the OSC output calls them): the retargeting
+    (:func:`models.humanoid.bone_locals`), the props (:func:`models.instrument.props`, which the frame
+    profile needs too) and the encoding of the 4 VMC bundles, each and in all."""
+    from models import humanoid as HU
+    from models import instrument as INS
+
+    from .capture import model_rate_audio
+    from .engine import Engine
+    from .osc import VmcEncoder
+    from .record import Recorder
+    from .sources import Chunk
+
+    rate, hop = stepper.info.sample_rate, stepper.info.features.hop
+    x = model_rate_audio(DEMO_AUDIO)[: int(seconds * rate)]
+    rec = Recorder()
+    stepper.reset()
+    Engine(stepper, [rec], max_lag_s=None).run(
+        (Chunk(x[i : i + hop], 0.0, (i + hop) / rate) for i in range(0, len(x) - hop + 1, hop)), flush=True)
+    joints = np.asarray(rec.arrays(stepper.fps)["joints"], np.float64)
+    enc = VmcEncoder()
+    HU.warm_up()
+    INS.props(joints[0])
+    us: dict[str, list[float]] = {"retarget": [], "props": [], "encode": [], "all": []}
+    for t, j in enumerate(joints):
+        t0 = time.perf_counter()
+        bones = HU.bone_locals(j)
+        t1 = time.perf_counter()
+        props = INS.props(j)
+        t2 = time.perf_counter()
+        enc.encode((t + 1) / stepper.fps, bones, props)
+        t3 = time.perf_counter()
+        for k, v in (("retarget", t1 - t0), ("props", t2 - t1), ("encode", t3 - t2), ("all", t3 - t0)):
+            us[k].append(1e6 * v)
+    out: dict[str, Any] = {k: {"p50": round(float(np.percentile(v, 50)), 1),
+                               "p99": round(float(np.percentile(v, 99)), 1)} for k, v in us.items()}
+    out["frames"] = len(joints)
+    out["share_of_real_time"] = round(out["all"]["p50"] * 1e-6 * stepper.fps, 4)  # p50 µs × fps
+    return out
+
+
 def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[[], None] | None = None,
                  port: int | None = None) -> tuple[dict, np.ndarray]:
     """Paced replay of the looped demo for ``seconds``; returns the stats and the per-frame latencies (ms).
@@ -236,7 +285,8 @@ def paced_replay(model: Path, seconds: float, threads: int = 1, ready: Callable[
     return st, np.array(lat)
 
 
-RTF_RECEIVERS = ("sleeping", "polling", "none")  # realtime_factor's far ends; the first gives `rtf`
+# realtime_factor's far ends; the first gives `rtf`; "vmc": the sleeping one gets the vmc profile too
+RTF_RECEIVERS = ("sleeping", "polling", "none", "vmc")
 RTF_WARM_UP_S = 5.0  # s of audio streamed, untimed, before each timed pass
 
 
@@ -269,7 +319,9 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
 
     Passes are taken in turn for each of :data:`RTF_RECEIVERS`: OSC to a
     local receiver that sleeps between datagrams, the same OSC to one that
-    polls, no OSC. ``rtf`` is the median pass of the first (a pass is ~2 s,
+    polls, no OSC, and the OSC to the sleeping receiver with the vmc profile
+    beside it (a second destination on the same receiver: what driving an
+    avatar adds). ``rtf`` is the median pass of the first (a pass is ~2 s,
     so one pause of the virtual machine moves a single pass, not the figure)
     with its ``passes``; ``by_receiver`` has every far end's median and passes,
     and the share of the engine's CPU that the kernel spent in software
@@ -288,6 +340,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     others = old - {min(old)} if len(old) > 1 else old
     _pin(sleeping.proc.pid, others)
     sleeping_out, sleeping_sink = _osc_sink(sleeping.port)
+    vmc_out, vmc_sink = _osc_sink(sleeping.port, vmc=True)
     eng = _engine(model, [], threads=threads, max_lag_s=None)
     prepare_for_realtime()  # as the command line streams
     passes: dict[str, list[float]] = {r: [] for r in RTF_RECEIVERS}
@@ -298,7 +351,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
     try:
         for _ in range(repeats):
             for receiver in RTF_RECEIVERS:
-                eng.sinks = [sleeping_sink] if receiver == "sleeping" else []
+                eng.sinks = {"sleeping": [sleeping_sink], "vmc": [vmc_sink]}.get(receiver, [])
                 if receiver == "polling":
                     polling = Drain(polling=True)
                     _pin(polling.proc.pid, others)
@@ -330,6 +383,7 @@ def realtime_factor(model: Path, repeats: int = 5, threads: int = 1) -> dict:
                     audio_s += audio
     finally:
         sleeping_out.close()
+        vmc_out.close()
         sleeping.close()
         if polling_out is not None:  # a pass that raised midway: its receiver too
             polling_out.close()
@@ -562,6 +616,7 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     res["pitch"] = {"tracker": "YIN, causal (realtime.pitch)", "lookahead_ms": pitch.cfg.lookahead_ms,
                     "window_ms": 1000 * pitch.window / pitch.sample_rate, "cost_us": pitch_cost(pitch)}
     res["decoder"] = {"cost_us": decoder_cost(stepper)}
+    res["vmc"] = {"cost_us": vmc_cost(stepper)}
     stepper.reset()
     hop, sr = stepper.info.features.hop, stepper.info.sample_rate
     res["algorithmic_latency_ms"] = 1000 * (hop + pitch.lookahead + stepper.lookahead * hop) / sr
@@ -572,6 +627,11 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
     dc = res["decoder"]["cost_us"]
     log(f"bench: the fingering decoder: {dc['p50']:.0f} µs a frame p50, p99 {dc['p99']:.0f} "
         f"({100 * dc['decoded_share']:.0f} % of the demo's frames decoded among a heard note's placements)")
+    vc = res["vmc"]["cost_us"]
+    log(f"bench: the vmc profile, a frame: {vc['all']['p50']:.0f} µs p50, p99 {vc['all']['p99']:.0f} "
+        f"(retarget {vc['retarget']['p50']:.0f}, props {vc['props']['p50']:.0f}, encoding the 4 bundles "
+        f"{vc['encode']['p50']:.0f} µs p50): {vc['share_of_real_time']:.4f} of real time at "
+        f"{stepper.fps} frames/s, before sending")
     if "step" in todo:
         res["step_ms"] = step_cost(model, threads=threads, stepper=stepper)
         log(f"bench: step cost (1 frame/call, {threads} thread): p50 {res['step_ms']['p50']:.3f} ms, "
@@ -593,7 +653,8 @@ def run_bench(model: Path, *, seconds: float = 60.0, max_streams: int = 32, out:
         log(f"bench: real-time factor on one core {rf['rtf']:.4f}, OSC to a sleeping local receiver (median "
             f"of {len(rf['passes'])} passes over the demo: {' '.join(f'{v:.4f}' for v in rf['passes'])}); "
             f"in turn with it: {by['polling']['rtf']:.4f} to a polling receiver, {by['none']['rtf']:.4f} "
-            "without OSC")
+            f"without OSC, {by['vmc']['rtf']:.4f} with a vmc destination beside the frame one (passes "
+            f"{' '.join(f'{v:.4f}' for v in by['vmc']['passes'])})")
         if all(v["softirq_share"] is not None for v in by.values()):
             log("bench:   the engine's CPU in the kernel's software interrupts (loopback delivery, waking "
                 "the receiver): " + ", ".join(f"{by[r]['softirq_share']:.1%} {r}" for r in RTF_RECEIVERS))

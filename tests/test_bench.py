@@ -20,7 +20,8 @@ def test_bench_short_run(test_models, tmp_path, capsys):
     assert 0 < rf["rtf"] < 1 and len(rf["passes"]) == 5
     assert min(rf["passes"]) <= rf["rtf"] <= max(rf["passes"])
     by = rf["by_receiver"]
-    assert list(by) == ["sleeping", "polling", "none"] and all(len(v["passes"]) == 5 for v in by.values())
+    assert list(by) == ["sleeping", "polling", "none", "vmc"]
+    assert all(len(v["passes"]) == 5 for v in by.values())
     assert all(v["softirq_share"] is None or 0 <= v["softirq_share"] <= 1 for v in by.values())
     assert by["sleeping"]["rtf"] == rf["rtf"] and rf["received_datagrams"] >= 5 * 2 * 2000  # 5 passes' frames
     assert res["streams"]["tried"] and res["streams"]["max_realtime_streams"] <= 2
@@ -52,6 +53,9 @@ def test_bench_only_some_parts(test_models, tmp_path, capsys):
     dc = res["decoder"]["cost_us"]
     assert 0 < dc["p50"] <= dc["p99"] and 0.5 < dc["decoded_share"] <= 1  # the demo is mostly heard notes
     assert "the fingering decoder" in text
+    vc = res["vmc"]["cost_us"]  # … and the vmc profile's
+    assert all(0 < vc[k]["p50"] <= vc[k]["p99"] for k in ("retarget", "props", "encode", "all"))
+    assert vc["frames"] > 500 and 0 < vc["share_of_real_time"] < 0.02 and "the vmc profile, a frame" in text
     assert not (out / "latency_histogram.png").exists()  # no replay, no histogram
     assert cli.main(["bench", "--model", str(test_models[0]), "--only", "step,speed", "--out", str(out)]) == 2
     assert "expected a comma-separated list of step, replay, rtf" in capsys.readouterr().err
