@@ -15,6 +15,9 @@ strip. It stops after ``--idle`` seconds without datagrams once the stream has
 begun, after ``--wait`` seconds if nothing ever arrives (an error), on
 Ctrl-C or SIGTERM.
 
+The props of the frame profile (``/syncviolin/violin``, ``/syncviolin/bow``) are checked and counted like
+every message of ours, not recorded: the recorded joints give them back (``models.instrument.props``).
+
 Bad input never stops it: a datagram that does not decode, or a message on one of the engine's addresses
 with other arguments (:func:`realtime.osc.check_message`), is counted (``bad_datagrams``) and its reason
 logged for the first few; the good messages of a bundle are kept. Frame numbers are grouped into runs

@@ -82,6 +82,7 @@ from datetime import datetime, timedelta, timezone
 from functools import lru_cache
 from typing import Any, NamedTuple
 
+import numba
 import numpy as np
 
 from models import humanoid as HU
@@ -302,13 +303,39 @@ class FrameEncoder:
         return [data[s:e] for s, e in zip(starts, self._ends, strict=True)]
 
 
-# native → Unity axes as matrices on row vectors: positions (x, y, z) → (x, z, y); quaternions
-# (x, y, z, w) → (−x, −z, −y, w) (models.skeleton.convert_coords / convert_rotation, preset "unity")
-_UNITY_POS = np.eye(3)[:, [0, 2, 1]]
-_UNITY_ROT = np.eye(4)[:, [0, 2, 1, 3]] * np.array([-1.0, -1.0, -1.0, 1.0])
-_ONES4 = np.ones((4, 1))
-_UNITY_POSE = np.zeros((7, 7))  # a row (position, quaternion) at once
-_UNITY_POSE[:3, :3], _UNITY_POSE[3:, 3:] = _UNITY_POS, _UNITY_ROT
+@numba.njit(cache=True, nogil=True)
+def _vmc_fill(pos, rot, vpos, vrot, bpos, brot, prev, f32, u32, buf, at, time_s, time_at):  # pragma: no cover
+    """The floats of one VMC frame into ``buf`` (the 4 bundles, concatenated), big-endian: row r of
+    :attr:`VmcEncoder.names` at byte ``at[r]`` (the root, row 0, stays as laid out), the bones' local
+    positions and rotations ``pos``, ``rot`` (52, 3), (52, 4) and the props' (3,), (4,), native frame →
+    Unity axes: positions (x, y, z) → (x, z, y), quaternions (x, y, z, w) → (−x, −z, −y, w)
+    (``models.skeleton.convert_coords`` / ``convert_rotation`` preset ``unity``), each quaternion's sign
+    chosen on the side of ``prev`` (the last frame's, updated); then the media time at ``time_at``.
+    ``f32`` (8,) float32 and ``u32`` its uint32 view: the scratch that gives a float's bytes."""
+    nb = pos.shape[0]
+    for r in range(1, nb + 3):
+        if r <= nb:
+            p, q = pos[r - 1], rot[r - 1]
+        elif r == nb + 1:
+            p, q = vpos, vrot
+        else:
+            p, q = bpos, brot
+        qx, qy, qz, qw = -q[0], -q[2], -q[1], q[3]
+        if qx * prev[r, 0] + qy * prev[r, 1] + qz * prev[r, 2] + qw * prev[r, 3] < 0.0:
+            qx, qy, qz, qw = -qx, -qy, -qz, -qw
+        prev[r, 0], prev[r, 1], prev[r, 2], prev[r, 3] = qx, qy, qz, qw
+        f32[0], f32[1], f32[2], f32[3], f32[4], f32[5], f32[6] = p[0], p[2], p[1], qx, qy, qz, qw
+        o = at[r]
+        for k in range(7):
+            _put_be(buf, o + 4 * k, u32[k])
+    f32[7] = time_s
+    _put_be(buf, time_at, u32[7])
+
+
+@numba.njit(cache=True, nogil=True)
+def _put_be(buf, o, v):  # pragma: no cover - compiled
+    """The 4 bytes of ``v`` (uint32) at ``buf[o]``, most significant first (OSC's byte order)."""
+    buf[o], buf[o + 1], buf[o + 2], buf[o + 3] = (v >> 24) & 0xFF, (v >> 16) & 0xFF, (v >> 8) & 0xFF, v & 0xFF
 
 
 class VmcEncoder:
@@ -343,13 +370,14 @@ class VmcEncoder:
                 pos += 4 + n
             off += len(b)
             self._ends.append(off)
-        self._template = np.frombuffer(b"".join(bundles), dtype=np.uint8)
-        self._dst = np.array(dst, dtype=np.intp)
-        self._vals = np.zeros((len(heads), 7), ">f4")
-        self._native = np.zeros((len(heads), 7))  # position, quaternion of each pose message, native frame
-        self._native[0, 6] = 1.0  # the root: at the origin, not turned
-        self._work = np.zeros((len(heads), 7))
+        # one buffer of the concatenated bundles, its floats overwritten each frame (the root's stay: at
+        # the origin, not turned)
+        self._buf = np.frombuffer(bytearray(b"".join(bundles)), dtype=np.uint8)
+        self._at = np.array(dst[::28], dtype=np.int64)  # where each pose message's 7 floats start
+        self._buf[self._at[0] + 24:self._at[0] + 28] = np.frombuffer(struct.pack(">f", 1.0), np.uint8)
         self._prev = np.zeros((len(heads), 4))
+        self._f32 = np.zeros(8, np.float32)
+        self._u32 = self._f32.view(np.uint32)
         self._starts = [0] + self._ends[:-1]
         self.sizes = [len(b) for b in bundles]
 
@@ -357,23 +385,19 @@ class VmcEncoder:
         """A new stream: quaternion signs start again from w ≥ 0."""
         self._prev[:] = 0.0
 
+    def warm_up(self) -> None:
+        """Encode the rest skeleton once and forget it: the retargeting's, the props' and this encoder's
+        compiled kernels are compiled (a fresh checkout) or loaded from numba's cache now, not on a frame."""
+        self.encode_joints(0.0, HU.rest_skeleton().positions)
+        self.reset()
+
     def encode(self, time_s: float, bones: HU.BoneLocals, props: INS.Props) -> list[bytes]:
         """The bundles of one frame: ``bones`` of :func:`models.humanoid.bone_locals` and ``props`` of
         :func:`models.instrument.props` (frame 0 of each, native frame), ``time_s`` the media time."""
-        n, nb = self._native, HU.N_BONES
-        n[1:nb + 1, :3], n[1:nb + 1, 3:] = bones.positions[0], bones.rotations[0]
-        n[nb + 1, :3], n[nb + 1, 3:] = props.violin_position[0], props.violin_rotation[0]
-        n[nb + 2, :3], n[nb + 2, 3:] = props.bow_position[0], props.bow_rotation[0]
-        w = self._work
-        np.matmul(n, _UNITY_POSE, out=w)  # native → Unity axes (convert_coords, convert_rotation "unity")
-        q = w[:, 3:]
-        q *= np.where((q * self._prev) @ _ONES4 < 0.0, -1.0, 1.0)  # (55, 1): signs continuous
-        self._prev[...] = q
-        self._vals[...] = w
-        buf = self._template.copy()
-        buf[self._dst] = self._vals.view(np.uint8).ravel()
-        buf[self._time_at:self._time_at + 4] = np.frombuffer(struct.pack(">f", time_s), dtype=np.uint8)
-        data = buf.tobytes()
+        _vmc_fill(bones.positions[0], bones.rotations[0], props.violin_position[0], props.violin_rotation[0],
+                  props.bow_position[0], props.bow_rotation[0], self._prev, self._f32, self._u32, self._buf,
+                  self._at, float(time_s), self._time_at)
+        data = self._buf.tobytes()
         return [data[s:e] for s, e in zip(self._starts, self._ends, strict=True)]
 
     def encode_joints(self, time_s: float, joints: np.ndarray) -> list[bytes]:
@@ -668,7 +692,7 @@ class OscOutput:
             p: FrameEncoder(p, coords) for p in self.groups if p in PROFILES}
         self.vmc = VmcEncoder() if "vmc" in self.groups else None
         if self.vmc is not None:
-            HU.warm_up()  # the retargeting kernel compiled or loaded now, not on the first frame
+            self.vmc.warm_up()  # the kernels compiled or loaded now, not on the first frame
         if self.vmc is not None or "frame" in self.encoders:
             INS.props(HU.rest_skeleton().positions)  # … and the props' kernel
         self._syncviolin = [k for k in self.links if (k.dest.profile or profile) != "vmc"]

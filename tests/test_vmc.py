@@ -281,6 +281,8 @@ def test_a_mixed_run_vmc_rebuilds_the_unity_joints_by_forward_kinematics(take, m
     try:
         dests = [Destination.parse(f"127.0.0.1:{vmc.port}/vmc"), Destination.parse(f"127.0.0.1:{frame.port}")]
         with OscOutput(dests, profile="frame", coords="unity") as out:
+            assert len(calls) == 1  # the kernels warmed up at the start, on the rest skeleton
+            calls.clear()
             for f in range(len(take)):
                 out.send_frame(f, (f + 1) / 60, take[f], CODES, CONF, pitch=(440.0, 0.9))
                 time.sleep(0.0005)  # a stream's pace, roughly: the receivers' buffers never fill
