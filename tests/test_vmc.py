@@ -296,6 +296,8 @@ def test_a_mixed_run_vmc_rebuilds_the_unity_joints_by_forward_kinematics(take, m
     assert len(calls) == len(take)  # retargeted once a sent frame
     assert len(gv) == 4 * len(take) and max(map(len, gv)) <= osc.MAX_DATAGRAM
     assert all(m.address.startswith("/VMC/") for d in gv for m in py_messages(d))
+    tags = {m.tags for d in gv + gf for m in osc.decode_datagram(d)}  # only i, f and s arguments, everywhere
+    assert {",sfffffff", ",i", ",f"} <= tags and all(set(t[1:]) <= set("ifs") for t in tags), tags
     assert not [m for d in gf for m in py_messages(d) if m.address.startswith("/VMC/")]
     frames = vmc_frames(gv)
     assert len(frames) == len(take)
