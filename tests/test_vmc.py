@@ -430,12 +430,14 @@ def test_start_up_errors_from_the_command_line(tmp_path, capsys):
 
 
 def test_a_replay_streams_vmc_and_frame_at_once(tmp_path):
-    """The command line end to end: ``replay --osc HOST:PORT/vmc --osc HOST:PORT --coords unity``."""
+    """The command line end to end: ``replay --osc HOST:PORT/vmc --osc HOST:PORT --coords unity --rate 30``:
+    both destinations get every sent frame, decimated alike."""
     vmc, frame = Sock(), Sock()
     demo = REPO / "realtime" / "demo" / "demo.ogg"
     try:
         rc = cli.main(["replay", str(demo), "--fast", "--duration", "2", "--quiet", "--osc",
                        f"127.0.0.1:{vmc.port}/vmc", "--osc", f"127.0.0.1:{frame.port}", "--coords", "unity",
+                       "--rate", "30",
                        "--json-stats", str(tmp_path / "s.json")])
         gv, gf = vmc.drain(), frame.drain()
     finally:
@@ -444,5 +446,6 @@ def test_a_replay_streams_vmc_and_frame_at_once(tmp_path):
     assert rc == 0
     frames = vmc_frames(gv)
     n_joints = sum(m.address == "/syncviolin/joints" for d in gf for m in py_messages(d))
-    assert len(frames) == n_joints >= 100 and max(map(len, gv)) <= osc.MAX_DATAGRAM
+    assert len(frames) == n_joints and 55 <= n_joints <= 61 and max(map(len, gv)) <= osc.MAX_DATAGRAM
+    assert np.allclose(np.diff([f["t"] for f in frames]), 1 / 30, atol=1e-4)  # every other model frame
     assert all(len(f["bones"]) == HU.N_BONES and len(f["trackers"]) == 2 and f["ok"] == 1 for f in frames)
