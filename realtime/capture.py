@@ -269,13 +269,15 @@ class Capture:
                "parents": S.PARENTS, "performer": np.str_("streamed"),
                "source": np.str_("osc"), "name": np.str_("streamed over OSC")}
         hop = SAMPLE_RATE // fps
-        if audio is None:
-            audio = np.zeros(T * hop, np.float32)
+        cfg = FeatureConfig(fps=fps)
+        if audio is None:  # silence: its log-mel is one row, repeated (not computed over the whole take)
+            out["audio"] = np.zeros(T * hop, np.float32)
+            out["mel"] = np.repeat(logmel(np.zeros(hop, np.float64), cfg)[:1], T, axis=0)
         else:  # the span of the received frames: frame f ends at sample (f + 1) · hop
             audio = np.asarray(audio, np.float32)[f0 * hop : (f1 + 1) * hop]
-            audio = np.pad(audio, (0, T * hop - len(audio)))
-        out["audio"], out["sr"] = audio, np.int64(SAMPLE_RATE)
-        out["mel"] = logmel(audio.astype(np.float64), FeatureConfig(fps=fps))
+            out["audio"] = np.pad(audio, (0, T * hop - len(audio)))
+            out["mel"] = logmel(out["audio"].astype(np.float64), cfg)
+        out["sr"] = np.int64(SAMPLE_RATE)
         return out
 
 

@@ -405,3 +405,17 @@ def test_a_message_that_cannot_be_stored_is_a_bad_datagram_not_a_lost_take(monke
     assert 0 < len(sent) < 30
     assert cap.frames() == len(sent) and cap.bad_datagrams == 30 - len(sent)
     assert "ZeroDivisionError" in cap.bad.reasons[0]
+
+
+def test_a_recording_without_audio_has_the_log_mel_of_its_silence():
+    """Without --audio the recording's sound is silence; its log-mel is the silence's, row for row (one
+    row repeated: a checkpoint of a long take does not compute the log-mel of minutes of zeros)."""
+    from models.features import FeatureConfig, logmel
+
+    cap = Capture()
+    for f in range(50):
+        for d in good_frame(f):
+            cap.feed(d)
+    z = cap.arrays(FPS)
+    assert z["audio"].shape == (50 * 400,) and not z["audio"].any()
+    np.testing.assert_array_equal(z["mel"], logmel(z["audio"].astype(np.float64), FeatureConfig(fps=FPS)))
