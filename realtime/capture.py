@@ -275,8 +275,8 @@ class Capture:
             out["mel"] = np.repeat(logmel(np.zeros(hop, np.float64), cfg)[:1], T, axis=0)
         else:  # the span of the received frames: frame f ends at sample (f + 1) · hop
             audio = np.asarray(audio, np.float32)[f0 * hop : (f1 + 1) * hop]
-            out["audio"] = np.pad(audio, (0, T * hop - len(audio)))
-            out["mel"] = logmel(out["audio"].astype(np.float64), cfg)
+            audio = np.pad(audio, (0, T * hop - len(audio)))
+            out["audio"], out["mel"] = audio, logmel(audio.astype(np.float64), cfg)
         out["sr"] = np.int64(SAMPLE_RATE)
         return out
 
