@@ -424,7 +424,7 @@ class FailingSocket:
 
 def test_send_errors_are_counted_not_raised(monkeypatch, frame_data):
     joints, codes, conf = frame_data
-    monkeypatch.setattr(osc.socket, "socket", FailingSocket)
+    monkeypatch.setattr(osc.destinations.socket, "socket", FailingSocket)
     out = OscOutput([Destination.parse("127.0.0.1:9000")])
     for k in range(10):
         out.send_frame(k, k / 60, joints, codes, conf)

@@ -202,7 +202,7 @@ def test_a_hostname_that_resolves_late_then_moves_then_stops(monkeypatch, frame_
             raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
         return [(socket.AF_INET, socket.SOCK_DGRAM, 17, "", answer["addr"])]
 
-    monkeypatch.setattr(osc, "getaddrinfo", fake_getaddrinfo)
+    monkeypatch.setattr(osc.destinations, "getaddrinfo", fake_getaddrinfo)
     with pytest.raises(OscError, match="could not resolve the host of OSC destination 'stage-pc.example:9"):
         Destination.parse("stage-pc.example:9000")  # the default: resolved now or an error
     late = Destination.parse("stage-pc.example:9000", resolve=False)
@@ -245,7 +245,7 @@ def test_the_refresh_thread_finds_a_hostname_without_the_send_waiting(monkeypatc
             raise socket.gaierror(socket.EAI_AGAIN, "Temporary failure in name resolution")
         return [(socket.AF_INET, socket.SOCK_DGRAM, 17, "", ("127.0.0.1", a.port))]
 
-    monkeypatch.setattr(osc, "getaddrinfo", slow_getaddrinfo)
+    monkeypatch.setattr(osc.destinations, "getaddrinfo", slow_getaddrinfo)
     late = Destination.parse("late.example:9000", resolve=False)
     out = OscOutput([late], resolve_period_s=0.05)
     (link,) = out.links
