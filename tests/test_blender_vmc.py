@@ -31,7 +31,7 @@ def _addon():
 
 
 # ---------------------------------------------------------------- a minimal VMC sender, for these tests
-# (the engine's own encoder is realtime/osc.py's --profile vmc; this one is written anew from DESIGN.md §9)
+# (the engine's own encoder is --profile vmc, realtime/osc/vmc.py; this one is written anew from DESIGN.md §9)
 def unity_position(v: np.ndarray) -> np.ndarray:
     """Native (x right, y forward, z up; right-handed) → Unity (x, y up, z forward; left-handed)."""
     return np.asarray(v)[..., [0, 2, 1]]
