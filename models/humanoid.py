@@ -865,6 +865,26 @@ def _cross_nb(a, b, out):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def quat_of_matrix_nb(R, q):  # pragma: no cover - compiled
+    """q (4,) = the unit quaternion (x, y, z, w), w ≥ 0, of rotation matrix R (3, 3) (Shepperd)."""
+    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
+    dw, dx = 1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22
+    dy, dz = 1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22
+    if dw >= dx and dw >= dy and dw >= dz:
+        x, y, z, w = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], dw
+    elif dx >= dy and dx >= dz:
+        x, y, z, w = dx, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0], R[2, 1] - R[1, 2]
+    elif dy >= dz:
+        x, y, z, w = R[0, 1] + R[1, 0], dy, R[1, 2] + R[2, 1], R[0, 2] - R[2, 0]
+    else:
+        x, y, z, w = R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], dz, R[1, 0] - R[0, 1]
+    n = np.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0:
+        n = -n
+    q[0], q[1], q[2], q[3] = x / n, y / n, z / n, w / n
+
+
+@numba.njit(cache=True, nogil=True)
 def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKIND, FING, FSGN, FAT, fpw,
                  REFIDX, SEQB, SEQK, SEQAT, PW, PJ, CAR, Gout, Qout, Oout):  # pragma: no cover - compiled
     T, nb, ng = P.shape[0], RDIR.shape[0], GA.shape[0]
@@ -954,21 +974,7 @@ def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKI
         for b in range(nb):
             Gout[t, b] = G[1 + b]
             _mm_nb(G[1 + PAR[b]], G[1 + b], L, True)
-            m00, m11, m22 = L[0, 0], L[1, 1], L[2, 2]
-            dw, dx, dy, dz = 1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22, 1.0 - m00 + m11 - m22, \
-                1.0 - m00 - m11 + m22
-            if dw >= dx and dw >= dy and dw >= dz:
-                qx, qy, qz, qw = L[2, 1] - L[1, 2], L[0, 2] - L[2, 0], L[1, 0] - L[0, 1], dw
-            elif dx >= dy and dx >= dz:
-                qx, qy, qz, qw = dx, L[0, 1] + L[1, 0], L[0, 2] + L[2, 0], L[2, 1] - L[1, 2]
-            elif dy >= dz:
-                qx, qy, qz, qw = L[0, 1] + L[1, 0], dy, L[1, 2] + L[2, 1], L[0, 2] - L[2, 0]
-            else:
-                qx, qy, qz, qw = L[0, 2] + L[2, 0], L[1, 2] + L[2, 1], dz, L[1, 0] - L[0, 1]
-            n = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-            if qw < 0:
-                n = -n
-            Qout[t, b, 0], Qout[t, b, 1], Qout[t, b, 2], Qout[t, b, 3] = qx / n, qy / n, qz / n, qw / n
+            quat_of_matrix_nb(L, Qout[t, b])
         Oout[t, 0] = 0.0
         for j in range(1, PJ.shape[0]):
             Gc = G[1 + CAR[j]]

@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from .humanoid import quat_of_matrix_nb
+
 # ----------------------------------------------------------------- violin, m ---
 VIOLIN_LENGTH = 0.59  # endpin → scroll tip
 BODY_LENGTH = 0.356
@@ -124,26 +126,6 @@ class Props:
 
 
 @numba.njit(cache=True, nogil=True)
-def _quat_nb(R, q):  # pragma: no cover - compiled
-    """q (4,) = the unit quaternion (x, y, z, w), w ≥ 0, of rotation matrix R (3, 3) (Shepperd)."""
-    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
-    dw, dx = 1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22
-    dy, dz = 1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22
-    if dw >= dx and dw >= dy and dw >= dz:
-        x, y, z, w = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], dw
-    elif dx >= dy and dx >= dz:
-        x, y, z, w = dx, R[0, 1] + R[1, 0], R[0, 2] + R[2, 0], R[2, 1] - R[1, 2]
-    elif dy >= dz:
-        x, y, z, w = R[0, 1] + R[1, 0], dy, R[1, 2] + R[2, 1], R[0, 2] - R[2, 0]
-    else:
-        x, y, z, w = R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], dz, R[1, 0] - R[0, 1]
-    n = np.sqrt(x * x + y * y + z * z + w * w)
-    if w < 0:
-        n = -n
-    q[0], q[1], q[2], q[3] = x / n, y / n, z / n, w / n
-
-
-@numba.njit(cache=True, nogil=True)
 def _unit_nb(v):  # pragma: no cover - compiled
     n = max(np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]), 1e-9)
     v[0], v[1], v[2] = v[0] / n, v[1] / n, v[2] / n
@@ -184,7 +166,7 @@ def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
             R[m, 0] = b0[m] * cr - n0[m] * sr  # b
             R[m, 1] = a[m]
             R[m, 2] = b0[m] * sr + n0[m] * cr  # n
-        _quat_nb(R, vrot[t])
+        quat_of_matrix_nb(R, vrot[t])
         for m in range(3):
             vpos[t, m] = chin[m]
         for p in range(local.shape[0]):
@@ -208,7 +190,7 @@ def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
             bpos[t, m] = frog[m]
             bpts[t, 0, m] = frog[m]
             bpts[t, 1, m] = frog[m] + bow_len * y[m]
-        _quat_nb(R, brot[t])
+        quat_of_matrix_nb(R, brot[t])
 
 
 def props(joints: np.ndarray) -> Props:
