@@ -1,5 +1,8 @@
 import os
+import socket
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -165,3 +168,51 @@ def stop_process(proc: subprocess.Popen, timeout: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+class Collector:
+    """A UDP socket on 127.0.0.1 (a free port, or ``port``) whose thread keeps every datagram as it comes.
+
+    ``grams``: the datagrams; :meth:`args` decodes them (``realtime.osc.decode_datagram``); :meth:`drain`
+    waits until nothing has come for a while; :meth:`close` lets the last ones land first."""
+
+    def __init__(self, port: int = 0) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.02)
+        self.port = self.sock.getsockname()[1]
+        self.grams: list[bytes] = []
+        self.last = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.grams.append(self.sock.recv(65536))
+                self.last = time.monotonic()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+
+    def args(self, address: str) -> list[tuple]:
+        """The arguments of every message to ``address`` received so far, in order."""
+        from realtime.osc import decode_datagram
+
+        return [m.args for g in list(self.grams) for m in decode_datagram(g) if m.address == address]
+
+    def drain(self, quiet_s: float = 0.3) -> list[bytes]:
+        """Everything received, once nothing has come for ``quiet_s``."""
+        while time.monotonic() - self.last < quiet_s:
+            time.sleep(0.05)
+        return list(self.grams)
+
+    def close(self, settle: float = 0.1) -> None:
+        time.sleep(settle)
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+

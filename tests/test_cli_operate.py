@@ -12,16 +12,16 @@ import shutil
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import soundfile as sf
+from conftest import Collector
 
 from realtime import cli
-from realtime.osc import ADDR_JOINTS, ADDR_STATUS, decode_datagram
+from realtime.osc import ADDR_JOINTS, ADDR_STATUS
 
 REPO = Path(__file__).resolve().parents[1]
 SR = 24000
@@ -34,37 +34,6 @@ def tone(tmp_path):
     path = tmp_path / "tone.wav"
     sf.write(path, (0.3 * np.sin(2 * np.pi * 440.0 * t)).astype(np.float32), 44100, subtype="FLOAT")
     return path
-
-
-class Raw:
-    """A UDP socket on a free port whose datagrams a thread decodes."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.05)
-        self.port = self.sock.getsockname()[1]
-        self.messages: list = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.messages += decode_datagram(self.sock.recv(65536))
-            except TimeoutError:
-                continue
-
-    def args(self, address: str) -> list[tuple]:
-        return [m.args for m in self.messages if m.address == address]
-
-    def close(self) -> None:
-        time.sleep(0.3)
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
 
 
 def refused_port() -> int:
@@ -80,12 +49,12 @@ def _main(capsys, *argv):
 
 
 def test_a_paced_replay_to_a_refusing_destination_beside_a_good_one(test_models, tone, tmp_path, capsys):
-    rx, gone = Raw(), refused_port()
+    rx, gone = Collector(), refused_port()
     stats, log = tmp_path / "s.json", tmp_path / "logs" / "engine.log"
     rc, text = _main(capsys, "replay", tone, "--model", test_models[0], "--duration", "2.5",
                      "--osc", f"127.0.0.1:{gone}", "--osc", f"127.0.0.1:{rx.port}",
                      "--json-stats", stats, "--log-file", log)
-    rx.close()
+    rx.close(0.3)
     assert rc == 0, text
     st = json.loads(stats.read_text())
     frames = [a[0] for a in rx.args(ADDR_JOINTS)]
@@ -127,7 +96,7 @@ def test_a_looped_replay_stops_cleanly_on_a_signal(test_models, tone, tmp_path, 
     the engine stops, the report and the stats are written, exit 0."""
     import signal
 
-    rx = Raw()
+    rx = Collector()
     stats = tmp_path / "s.json"
     proc = subprocess.Popen([sys.executable, "-m", "realtime", "replay", str(tone), "--loop", "--quiet",
                              "--model", str(test_models[0]), "--osc", f"127.0.0.1:{rx.port}",
@@ -145,18 +114,18 @@ def test_a_looped_replay_stops_cleanly_on_a_signal(test_models, tone, tmp_path, 
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        rx.close()
+        rx.close(0.3)
     st = json.loads(stats.read_text())
     assert st["sent"] >= 1 and "Traceback" not in err
     assert [a[0] for a in rx.args(ADDR_JOINTS)] == list(range(st["sent"]))  # nothing sent after the report
 
 
 def test_a_hostname_that_does_not_resolve_is_a_warning_beside_another(test_models, tone, tmp_path, capsys):
-    rx = Raw()
+    rx = Collector()
     stats = tmp_path / "s.json"
     rc, text = _main(capsys, "replay", tone, "--fast", "--model", test_models[0], "--osc",
                      "no-such-host.invalid:9000", "--osc", f"127.0.0.1:{rx.port}", "--json-stats", stats)
-    rx.close()
+    rx.close(0.3)
     assert rc == 0, text
     assert "syncviolin: warning: OSC destination no-such-host.invalid:9000 does not resolve now; trying " \
            "again every 10 s" in text
@@ -290,7 +259,7 @@ class TtyErr:
 def test_the_status_line_on_a_terminal_and_the_status_message(monkeypatch):
     from realtime.osc import Destination, OscOutput
 
-    rx, gone = Raw(), refused_port()
+    rx, gone = Collector(), refused_port()
     err = TtyErr()
     monkeypatch.setattr("sys.stderr", err)
     source = argparse.Namespace(state="waiting")  # a source may say so (the input's supervision)
@@ -307,7 +276,7 @@ def test_the_status_line_on_a_terminal_and_the_status_message(monkeypatch):
             status.end()
     finally:
         out.close()
-        rx.close()
+        rx.close(0.3)
     (*_, last) = rx.args(ADDR_STATUS)
     assert last[3] == 7 and last[5] == "waiting" and last[6] == 2 and last[7] >= 1 and last[8] == 1
     assert last[4] > 0.09  # uptime since the status line started

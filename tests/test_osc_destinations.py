@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Collector
 
 from realtime import osc
 from realtime.osc import Destination, OscError, OscOutput, decode_datagram
@@ -30,41 +31,9 @@ def frame_data():
     return rng.uniform(-1, 1, (75, 3)), np.array([0, 1, 2, 3], np.int8), np.array([0.9, 0.8, 0.7, 0.6])
 
 
-class Collector:
-    """A UDP socket on 127.0.0.1 (a free port, or ``port``) whose datagrams a thread collects."""
-
-    def __init__(self, port: int = 0) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(0.02)
-        self.port = self.sock.getsockname()[1]
-        self.grams: list[bytes] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.grams.append(self.sock.recv(65536))
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-
-    def frames(self) -> list[int]:
-        """The frame numbers of the ``/syncviolin/joints`` messages received, in order."""
-        return [m.args[0] for g in self.grams for m in decode_datagram(g) if m.address == osc.ADDR_JOINTS]
-
-    def statuses(self) -> list[tuple]:
-        return [m.args for g in self.grams for m in decode_datagram(g) if m.address == osc.ADDR_STATUS]
-
-    def close(self, settle: float = 0.1) -> None:
-        time.sleep(settle)
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
+def frames(c: Collector) -> list[int]:
+    """The frame numbers of the ``/syncviolin/joints`` messages ``c`` received, in order."""
+    return [a[0] for a in c.args(osc.ADDR_JOINTS)]
 
 
 def send(out: OscOutput, frame_data, frames: range, pause: float = 0.002) -> None:
@@ -98,9 +67,9 @@ def test_a_receiver_that_closes_and_comes_back(frame_data):
         out.close()
         a.close()
         b.close()
-    assert a.frames() == list(range(160))  # every frame reached the other receiver, in order
-    assert b.frames()[-50:] == list(range(110, 160))  # the one that came back receives again
-    status = a.statuses()[-1]  # f f f i f s i i i s, as sent while b refused
+    assert frames(a) == list(range(160))  # every frame reached the other receiver, in order
+    assert frames(b)[-50:] == list(range(110, 160))  # the one that came back receives again
+    status = a.args(osc.ADDR_STATUS)[-1]  # f f f i f s i i i s, as sent while b refused
     assert status[4:9] == (5.0, "running", 0, refused, 1)
     entry_a, entry_b = status[9].split(" ")
     assert entry_a == f"127.0.0.1:{a.port}=0"
@@ -140,11 +109,11 @@ def test_an_unroutable_destination_beside_a_good_one(frame_data):
     finally:
         out.close()
         a.close()
-    assert a.frames() == list(range(50))
+    assert frames(a) == list(range(50))
     n = 50 * 3 + 2 + 1  # joints, playing, props a frame, the first frame's bow and string events, the status
     assert bad.errors == {"ENETUNREACH": n} and bad.sent == 0 and fake.sends == n
     assert good.error_count == 0 and good.sent == n
-    assert a.statuses()[-1][9].split(" ")[1].startswith(f"203.0.113.7:9000={n - 1}!ENETUNREACH:")
+    assert a.args(osc.ADDR_STATUS)[-1][9].split(" ")[1].startswith(f"203.0.113.7:9000={n - 1}!ENETUNREACH:")
 
 
 @pytest.mark.skipif(shutil.which("unshare") is None or shutil.which("ip") is None,
@@ -229,8 +198,8 @@ def test_a_hostname_that_resolves_late_then_moves_then_stops(monkeypatch, frame_
         a.close()
         b.close()
     assert good.error_count == 0
-    assert a.frames() == list(range(10)) + sorted(2 * list(range(10, 20))) + list(range(20, 40))
-    assert b.frames() == list(range(20, 40))
+    assert frames(a) == list(range(10)) + sorted(2 * list(range(10, 20))) + list(range(20, 40))
+    assert frames(b) == list(range(20, 40))
     assert link.errors == {"unresolved": 32} and link.sent == 30 * 3
 
 
@@ -254,13 +223,13 @@ def test_the_refresh_thread_finds_a_hostname_without_the_send_waiting(monkeypatc
         ready.set()
         t_end = time.monotonic() + 5.0
         k = 0
-        while time.monotonic() < t_end and not a.frames():
+        while time.monotonic() < t_end and not frames(a):
             t0 = time.perf_counter()
             out.send_frame(k, k / 60, *frame_data)
             worst = max(worst, time.perf_counter() - t0)
             k += 1
             time.sleep(1 / 60)
-        assert a.frames(), "the hostname was never resolved again"
+        assert frames(a), "the hostname was never resolved again"
     finally:
         out.close()
         a.close()

@@ -6,14 +6,13 @@ parser and liblo's oscdump; a receiver written here rebuilds the joints by forwa
 from __future__ import annotations
 
 import argparse
-import socket
 import subprocess
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Collector
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_message import OscMessage
 from test_osc import LineReader, free_udp_port, needs, stop
@@ -33,42 +32,6 @@ N_VMC = 1 + HU.N_BONES + 2 + 2  # root, bones, two trackers, OK, T
 
 
 # ---------------------------------------------------------------- helpers
-class Sock:
-    """A UDP socket on a free port whose thread keeps every datagram as it comes."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.port = self.sock.getsockname()[1]
-        self.got: list[bytes] = []
-        self.last = time.monotonic()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.got.append(self.sock.recv(65536))
-                self.last = time.monotonic()
-            except TimeoutError:
-                pass
-            except OSError:
-                return
-
-    def drain(self, quiet_s: float = 0.3) -> list[bytes]:
-        """Everything received, once nothing has come for ``quiet_s``."""
-        while time.monotonic() - self.last < quiet_s:
-            time.sleep(0.05)
-        return list(self.got)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        self.sock.close()
-
-
 def py_messages(datagram: bytes) -> list[OscMessage]:
     """python-osc's own parse of a datagram: a bundle's messages in order, or the one message."""
     if OscBundle.dgram_is_bundle(datagram):
@@ -277,7 +240,7 @@ def test_a_mixed_run_vmc_rebuilds_the_unity_joints_by_forward_kinematics(take, m
     calls = []
     real = HU.bone_locals
     monkeypatch.setattr(HU, "bone_locals", lambda j: calls.append(1) or real(j))
-    vmc, frame = Sock(), Sock()
+    vmc, frame = Collector(), Collector()
     try:
         dests = [Destination.parse(f"127.0.0.1:{vmc.port}/vmc"), Destination.parse(f"127.0.0.1:{frame.port}")]
         with OscOutput(dests, profile="frame", coords="unity") as out:
@@ -432,7 +395,7 @@ def test_start_up_errors_from_the_command_line(tmp_path, capsys):
 def test_a_replay_streams_vmc_and_frame_at_once(tmp_path):
     """The command line end to end: ``replay --osc HOST:PORT/vmc --osc HOST:PORT --coords unity --rate 30``:
     both destinations get every sent frame, decimated alike."""
-    vmc, frame = Sock(), Sock()
+    vmc, frame = Collector(), Collector()
     demo = REPO / "realtime" / "demo" / "demo.ogg"
     try:
         rc = cli.main(["replay", str(demo), "--fast", "--duration", "2", "--quiet", "--osc",
