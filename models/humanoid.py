@@ -858,7 +858,8 @@ def _mm_nb(A, B, out, at=False):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _cross_nb(a, b, out):  # pragma: no cover - compiled
+def cross_nb(a, b, out):  # pragma: no cover - compiled
+    """out (3,) = a × b."""
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
@@ -912,7 +913,7 @@ def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKI
         d = both[:nb]
         vec[:nv] = both[nb:]
         for side in range(2):  # the back of the hand, sgn · (hand axis × knuckle line)
-            _cross_nb(vec[2 * side], vec[2 * side + 1], c)
+            cross_nb(vec[2 * side], vec[2 * side + 1], c)
             n = max(np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), 1e-12)
             sg = -1.0 if side == 0 else 1.0
             for i in range(3):
@@ -924,12 +925,12 @@ def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKI
                 for m in range(3):
                     ref[r, m] += TW[i] * vec[TVEC[i], m]
             else:
-                _cross_nb(vec[TVEC[i]], d[REFIDX[r]], c)
+                cross_nb(vec[TVEC[i]], d[REFIDX[r]], c)
                 for m in range(3):
                     ref[r, m] += TW[i] * c[m]
         for f in range(FING.shape[0]):  # each finger's bend plane
-            _cross_nb(d[FING[f, 0]], d[FING[f, 1]], c)
-            _cross_nb(d[FING[f, 1]], d[FING[f, 2]], c2)
+            cross_nb(d[FING[f, 0]], d[FING[f, 1]], c)
+            cross_nb(d[FING[f, 1]], d[FING[f, 2]], c2)
             for ph in range(3):
                 for m in range(3):
                     ref[FAT[f, ph], m] += fpw * FSGN[f] * (c[m] + c2[m])
@@ -945,7 +946,7 @@ def _retarget_nb(P, GA, GB, fallback, RDIR, RROLL, RFT, PAR, TREF, TVEC, TW, TKI
             if SEQK[i] == 0:  # least rotation from the parent
                 for m in range(3):
                     s[m] = Gp[m, 0] * RDIR[b, 0] + Gp[m, 1] * RDIR[b, 1] + Gp[m, 2] * RDIR[b, 2]
-                _cross_nb(s, d[b], c)
+                cross_nb(s, d[b], c)
                 cc = s[0] * d[b, 0] + s[1] * d[b, 1] + s[2] * d[b, 2]
                 if cc < -1.0 + 1e-9:
                     c2[0], c2[1], c2[2] = 0.3, 0.5, 0.8

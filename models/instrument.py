@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .humanoid import quat_of_matrix_nb
+from .humanoid import cross_nb, quat_of_matrix_nb
 
 # ----------------------------------------------------------------- violin, m ---
 VIOLIN_LENGTH = 0.59  # endpin → scroll tip
@@ -132,13 +132,6 @@ def _unit_nb(v):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _cross_nb(a, b, out):  # pragma: no cover - compiled
-    out[0] = a[1] * b[2] - a[2] * b[1]
-    out[1] = a[2] * b[0] - a[0] * b[2]
-    out[2] = a[0] * b[1] - a[1] * b[0]
-
-
-@numba.njit(cache=True, nogil=True)
 def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
               vpos, vrot, bpos, brot, vpts, bpts):  # pragma: no cover - compiled
     """J (T, 6, 3) the joints of _USED → the outputs (:class:`Props`), frame by frame."""
@@ -161,7 +154,7 @@ def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
         _unit_nb(a)
         n0[0], n0[1], n0[2] = -a[2] * a[0], -a[2] * a[1], 1.0 - a[2] * a[2]  # up, square to a
         _unit_nb(n0)
-        _cross_nb(a, n0, b0)
+        cross_nb(a, n0, b0)
         for m in range(3):
             R[m, 0] = b0[m] * cr - n0[m] * sr  # b
             R[m, 1] = a[m]
@@ -184,7 +177,7 @@ def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
             k = y[2]
             z[0], z[1], z[2] = -k * y[0], -k * y[1], 1.0 - k * y[2]
         _unit_nb(z)
-        _cross_nb(y, z, x)
+        cross_nb(y, z, x)
         for m in range(3):
             R[m, 0], R[m, 1], R[m, 2] = x[m], y[m], z[m]
             bpos[t, m] = frog[m]

@@ -216,3 +216,17 @@ class Collector:
         self._thread.join(2)
         self.sock.close()
 
+
+def blender_or_skip() -> str:
+    """The path of Debian's ``blender``; without it a skip, or a failure where SYNCVIOLIN_REQUIRE_DATA is
+    set (CI installs it: a Blender test must not pass there by skipping)."""
+    import shutil
+
+    blender = shutil.which("blender")
+    if blender is None:
+        reason = "blender is not installed (Debian package blender)"
+        if REQUIRE_DATA:
+            pytest.fail(f"SYNCVIOLIN_REQUIRE_DATA is set and {reason}", pytrace=False)
+        pytest.skip(reason)
+    return blender
+

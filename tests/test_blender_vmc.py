@@ -4,14 +4,13 @@ demo's retargeted frames poses the armature onto the joints."""
 
 import importlib.util
 import json
-import shutil
 import socket
 import subprocess
 import time
 
 import numpy as np
 import pytest
-from conftest import REPO, REQUIRE_DATA
+from conftest import REPO, blender_or_skip
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
@@ -212,14 +211,7 @@ V.unregister()
 '''
 
 
-def _blender():
-    blender = shutil.which("blender")
-    if blender is None:
-        reason = "blender is not installed (Debian package blender)"
-        if REQUIRE_DATA:
-            pytest.fail(f"SYNCVIOLIN_REQUIRE_DATA is set and {reason}", pytrace=False)
-        pytest.skip(reason)
-    return blender
+_blender = blender_or_skip
 
 
 def _run_in_blender(tmp_path, joints: np.ndarray, *, height: float, positions: bool, trackers=None,

@@ -2,14 +2,13 @@
 ``syncviolin infer --bvh`` / ``listen --bvh``."""
 
 import json
-import shutil
 import socket
 import subprocess
 import threading
 
 import numpy as np
 import pytest
-from conftest import REPO, REQUIRE_DATA
+from conftest import REPO, blender_or_skip
 
 from models import bvh as B
 from models import humanoid as H
@@ -116,12 +115,7 @@ def test_blender_imports_the_file_and_its_bones_sit_on_the_joints(demo_take, dem
     """Blender from Debian, headless, by realtime/receivers/blender/import_bvh.py: its BVH importer
     (Forward −Z, Up Y, Scale 0.01) puts every bone's head (in world space) on its joint at sampled frames,
     within 5 mm: Blender's (x, y, z) = native (−x, −y, z) in metres, at the file's 60 fps."""
-    blender = shutil.which("blender")
-    if blender is None:
-        reason = "blender is not installed (Debian package blender)"
-        if REQUIRE_DATA:
-            pytest.fail(f"SYNCVIOLIN_REQUIRE_DATA is set and {reason}", pytrace=False)
-        pytest.skip(reason)
+    blender = blender_or_skip()
     out = tmp_path / "heads.json"
     T = len(demo_joints)
     frames = [0, 1, T // 3, T // 2, T - 1]
