@@ -372,9 +372,12 @@ def picture(out: Path, t: np.ndarray, late: np.ndarray, rss: dict, events: list[
         return
     colours = {"receiver": "tab:blue", "burst": "tab:orange", "hog": "tab:red", "jack": "tab:purple"}
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
-    ax1.plot(t / 60, np.maximum(late * 1e3, 0.01), lw=0.4, color="k")
-    ax1.set_yscale("log")
-    ax1.set_ylabel("replay frame late (ms)")
+    if len(t):  # the latest frame of every second (a second without frames: a gap in the line)
+        sec = np.floor(t).astype(np.int64)
+        worst = np.full(sec.max() + 1, np.nan)
+        np.fmax.at(worst, sec, late * 1e3)
+        ax1.plot(np.arange(len(worst)) / 60, worst, lw=0.6, color="k")
+    ax1.set_ylabel("latest replay frame\nof each second (ms late)")
     for ev in events:
         a = ev.get("t_start", ev["at_s"]) / 60
         b = ev.get("t_end", ev["at_s"]) / 60
