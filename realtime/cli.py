@@ -443,6 +443,7 @@ class StatusLine:
         self.started = time.monotonic()
         self._failing: set[str] = set()  # the destinations failing at the last call
         self._on_screen = False  # a terminal line rewritten in place is showing (a log line goes below it)
+        self._lost_unreported = False  # the input was lost since the last status (shown in the next one)
 
     def _log(self, level: int, message: str) -> None:
         if self._on_screen:
@@ -458,6 +459,7 @@ class StatusLine:
         """A :class:`realtime.sources.InputChange` of ``run --reconnect``: one log line (a warning when the
         input is lost)."""
         if change.state == "lost":
+            self._lost_unreported = True
             self._log(logging.WARNING, f"input lost: {change.reason}; trying again by name every "
                                        f"{getattr(self.source, 'retry_seconds', 1.0):g} s")
         elif change.state == "waiting":
@@ -489,8 +491,11 @@ class StatusLine:
         fps = engine.fps_now()
         now = time.monotonic()
         uptime, state = now - self.started, self.input_state()
+        sent_state = state  # what the status message and the page say: every loss shows in one, however
+        if self._lost_unreported:  # soon the source moved on (to waiting, or running again)
+            sent_state, self._lost_unreported = "lost", False
         if self.osc is not None:
-            self.osc.send_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=state,
+            self.osc.send_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=sent_state,
                                  bad_blocks=st.chunk_errors)
         failing = self._destinations(now)
         if self.viewer is not None:
@@ -498,7 +503,7 @@ class StatusLine:
             if self.osc is not None:
                 books = {"osc_errors": sum(k.error_count for k in self.osc.links), "failing": len(failing),
                          "destinations": " ".join(k.compact(now) for k in self.osc.links)}
-            self.viewer.set_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=state,
+            self.viewer.set_status(fps, p50, p99, st.dropped, uptime_s=uptime, input_state=sent_state,
                                    bad_blocks=st.chunk_errors, **books)
         cur = engine.current
         state_text = "—"

@@ -286,6 +286,34 @@ def test_the_status_line_on_a_terminal_and_the_status_message(monkeypatch):
     assert f"OSC failing: 127.0.0.1:{gone} ECONNREFUSED 0 s" in err.text
 
 
+def test_a_loss_shows_in_the_next_status_message_however_soon_the_input_moved_on(monkeypatch):
+    """The source may go lost → waiting (or back to running) between two status messages, once a second:
+    the next message still says lost, once; the terminal line says what is true now."""
+    from realtime.sources import InputChange
+
+    sent = []
+
+    class Osc:
+        links: list = []
+        stats = {"send_errors": 0}
+
+        def send_status(self, *args, input_state, **kw):
+            sent.append(input_state)
+
+    monkeypatch.setattr("sys.stderr", TtyErr())
+    source = argparse.Namespace(state="running", reason="", retry_seconds=1.0)
+    with cli.engine_logging(argparse.Namespace(log_file=None)):
+        status = cli.StatusLine(True, Osc(), source)
+        status(FakeEngine())
+        status.input_changed(InputChange("lost", "gone"))
+        source.state = "waiting"
+        status.input_changed(InputChange("waiting", "looking"))
+        status(FakeEngine())
+        status(FakeEngine())
+        status.end()
+    assert sent == ["running", "lost", "waiting"]
+
+
 def test_the_input_lost_and_back_in_the_status_line_and_the_log(monkeypatch):
     """run --reconnect: the state and its reason in the live line; a warning when the input is lost and a
     line when it runs again (below the live line)."""
