@@ -83,6 +83,18 @@ METRIC_SETS = {"RA": (11, 12), "LA": (38, 39), "LF": LEFT_TIPS}
 COORD_PRESETS = ("zup", "unity", "unreal")
 
 
+# each preset's axis map: the native axes it takes, in order; its unit (× metres); the map's determinant (−1:
+# left-handed, a reflection). Every map here is its own inverse, up to the unit.
+_AXIS_MAPS = {"zup": ([0, 1, 2], 1.0, 1.0), "unity": ([0, 2, 1], 1.0, -1.0),
+              "unreal": ([1, 0, 2], 100.0, -1.0)}
+
+
+def _axis_map(preset: str) -> tuple[list[int], float, float]:
+    if preset not in _AXIS_MAPS:
+        raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
+    return _AXIS_MAPS[preset]
+
+
 def convert_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     """Native (..., 3) metres → ``preset``.
 
@@ -92,30 +104,19 @@ def convert_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     j = np.asarray(joints)
     if j.shape[-1] != 3:
         raise ValueError(f"expected (..., 3) coordinates, got shape {j.shape}")
+    axes, unit, _ = _axis_map(preset)
     if preset == "zup":
         return j
-    if preset == "unity":
-        return j[..., [0, 2, 1]]
-    if preset == "unreal":
-        return 100.0 * j[..., [1, 0, 2]]
-    raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
+    return j[..., axes] if unit == 1.0 else unit * j[..., axes]
 
 
 def native_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     """The inverse of :func:`convert_coords`: ``preset`` (..., 3) → native metres."""
     j = np.asarray(joints)
+    axes, unit, _ = _axis_map(preset)
     if preset == "zup":
         return j
-    if preset == "unity":
-        return j[..., [0, 2, 1]]
-    if preset == "unreal":
-        return j[..., [1, 0, 2]] / 100.0
-    raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
-
-
-# each preset's axis map as (the native axes it takes, in order; its determinant): a preset's vector is
-# scale · native[axes]; a map of determinant −1 (both presets here: left-handed) is a reflection
-_AXIS_MAPS = {"zup": ((0, 1, 2), 1.0), "unity": ((0, 2, 1), -1.0), "unreal": ((1, 0, 2), -1.0)}
+    return j[..., axes] if unit == 1.0 else j[..., axes] / unit
 
 
 def convert_rotation(quaternions: np.ndarray, preset: str) -> np.ndarray:
@@ -130,13 +131,11 @@ def convert_rotation(quaternions: np.ndarray, preset: str) -> np.ndarray:
     q = np.asarray(quaternions)
     if q.shape[-1] != 4:
         raise ValueError(f"expected (..., 4) quaternions (x, y, z, w), got shape {q.shape}")
-    if preset not in _AXIS_MAPS:
-        raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
-    axes, det = _AXIS_MAPS[preset]
+    axes, _, det = _axis_map(preset)
     if preset == "zup":
         return q
     out = np.empty_like(q)
-    out[..., :3] = det * q[..., list(axes)]
+    out[..., :3] = det * q[..., axes]
     out[..., 3] = q[..., 3]
     return out
 

@@ -38,12 +38,12 @@ from .errors import EngineError
 from .events import HoldConfig
 from .fingering import DecoderConfig
 from .onsets import OnsetConfig
+from .osc import VMC_PORT
 from .pitch import PitchConfig, PitchStream
 from .signals import stop_on_signals
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "pretrained" / "default.onnx"
 DEFAULT_OSC = "127.0.0.1:9000"
-VMC_PORT = 39539  # realtime.osc.VMC_PORT (not imported here: the parser stays light)
 HEIGHT_RANGE_M = (1.40, 2.20)  # --height: a plausible adult (the model's body and the rest pose are adults')
 DEFAULT_HTTP = "127.0.0.1:8765"
 RENDER_FPS = 30  # render's video frames per second
