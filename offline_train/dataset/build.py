@@ -5,6 +5,7 @@
         [--jobs J] [--real DIR] [--sampler-holdout SPEC] [--sampler-share P] [--rooms auto|real|synthetic]
         [--room-holdout SPEC] [--codec-probability P] [--no-mic]
         [--only-split SPLIT] [--sampler-notes kept|held-out] [--rooms held-out] [--held-out-timbre]
+        [--sul-share P]
 
 One ``.npz`` per performance under ``OUT/{train,validation,test}/``; the split
 is by piece (all takes and all TNUA annotators of one piece land together),
@@ -21,7 +22,10 @@ any take: the sampler notes of ``--sampler-holdout`` (default every third note p
 string) — and never in a train or validation take: the rooms of ``--room-holdout``
 (half the test takes use them). Every take also gets a microphone's colour and, with
 ``--codec-probability`` (default 0.3 where ffmpeg is installed), a lossy mp3/opus round
-trip realigned to the original timing. ``summary.json`` records all of it under
+trip realigned to the original timing. With the sampler in the pool, ``--sul-share`` (default 0.4) of
+the train/validation renditions get one more take, its fingering planned anew *sul* G, D or A
+(:data:`.planner.SUL_COSTS`: high notes on the lower strings, which the annotations rarely have) and
+played by the sampler, whose notes are true to the string (``-sulG`` etc. in the file name). ``summary.json`` records all of it under
 ``audio``; each file under ``augment``, ``room``, ``sampler_files``, ``note_samples``.
 
 The held-out-timbre test set (``--held-out-timbre``, short for ``--only-split test --renderer sampler
@@ -85,6 +89,10 @@ NOTE_COLUMNS = ("start_s", "end_s", "pitch", "string", "position", "finger", "bo
 HOLDOUT_PERFORMER_INDEX = -1  # the last performer in PERFORMERS is kept out of train/validation
 REAL_NOTES, REAL_ROOMS = "iowa_violin", "rooms"  # folders under --real
 SAMPLER_SHARE = 0.5  # share of takes the sampler plays in --renderer mixed (when --real has the notes)
+#: share of train/validation piece renditions that get one more take, fingered *sul* a lower string
+#: (:data:`.planner.SUL_COSTS`) and played by the sampler, whose notes are true to the string
+SUL_SHARE = 0.4
+SUL_STRINGS = ((L.G, 0.4), (L.D, 0.35), (L.A, 0.25))  # the string of a sul take, and how often
 HELD_OUT_ROOM_SHARE = 0.5  # share of test takes in a held-out room
 SAMPLER_NOTES_CHOICES = ("kept", "held-out")  # = render.sampler.SAMPLER_NOTES (not imported at start-up)
 SANITY_MAX_SPEED = 8.0  # m/s, reported per file
@@ -144,12 +152,14 @@ class Job:
     out: str
     audio: AudioSettings = AudioSettings()
     room: str = ""  # a real room's name; "" = a synthetic room
+    sul: int | None = None  # a string code: the fingering planned anew sul that string (planner.plan)
 
     @property
     def stem(self) -> str:
         safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in Path(self.ref).stem.split("#")[0])
         tag = self.ref.split("#")[1] if "#" in self.ref else ""
-        return f"{self.piece.source}-{safe}{('-' + tag) if tag else ''}-t{self.take}-{self.performer}"
+        sul = f"-sul{L.CLASSES['string'][self.sul]}" if self.sul is not None else ""
+        return f"{self.piece.source}-{safe}{('-' + tag) if tag else ''}-t{self.take}{sul}-{self.performer}"
 
 
 # ----------------------------------------------------------------------------- listing
@@ -246,18 +256,26 @@ def choose_room(rooms: tuple[tuple[str, ...], tuple[str, ...]] | None, split: st
 
 
 def make_jobs(pieces, splits, performers, sounds, *, takes, seed, fps, out, weights=None, rooms=None,
-              audio: AudioSettings | None = None) -> list[Job]:
+              audio: AudioSettings | None = None, sul_share: float = 0.0) -> list[Job]:
     """Takes per piece; performer and sound drawn per take; extra held-out takes on test pieces.
 
     ``weights``: draw probabilities of ``sounds`` (:func:`sound_weights`; None: uniform); ``rooms``:
     (train rooms, held-out rooms) to draw each take's room from (:func:`choose_room`), None: synthetic.
+    ``sul_share``: the share of train/validation renditions (piece × annotator) that get one more take,
+    fingered sul a string drawn from :data:`SUL_STRINGS` and played by a sampler sound (none when the pool
+    has no sampler sound). Its draws have their own random stream, so every other take is as without it.
     """
+    from .render import SAMPLER_PREFIX
+
+    sul_codes = [c for c, _ in SUL_STRINGS]
+    sul_p = np.array([w for _, w in SUL_STRINGS]) / sum(w for _, w in SUL_STRINGS)
     if len(performers) < 2 or len(sounds) < 2:
         hold_perf, hold_sound = None, None
     else:
         hold_perf, hold_sound = performers[HOLDOUT_PERFORMER_INDEX], sounds[-1]
     seen_perf = [p for p in performers if p != hold_perf]
     seen_sound = [s for s in sounds if s != hold_sound]
+    samplers = [s for s in seen_sound if s.startswith(SAMPLER_PREFIX)]
     p_sound = None
     if weights is not None:
         w = np.array([wt for s, wt in zip(sounds, weights, strict=True) if s != hold_sound], dtype=np.float64)
@@ -279,10 +297,16 @@ def make_jobs(pieces, splits, performers, sounds, *, takes, seed, fps, out, weig
                 plan.append((takes, hold_perf, draw_sound(rng)))
                 plan.append((takes + 1, seen_perf[rng.integers(len(seen_perf))], hold_sound))
             room_rng = np.random.default_rng([seed, pi, ri, 0x524F4F4D])  # its own stream: seeds unchanged
+            settings = audio if audio is not None else AudioSettings()
             for take, perf, sound in plan:
                 jobs.append(Job(piece, ref, split, take, perf, sound, int(rng.integers(2**31)) ^ take, fps,
-                                str(out), audio if audio is not None else AudioSettings(),
-                                choose_room(rooms, split, room_rng)))
+                                str(out), settings, choose_room(rooms, split, room_rng)))
+            sul_rng = np.random.default_rng([seed, pi, ri, 0x53554C])  # "SUL": its own stream too
+            if split != "test" and samplers and sul_rng.uniform() < sul_share:
+                sul = sul_codes[int(sul_rng.choice(len(sul_codes), p=sul_p))]
+                jobs.append(Job(piece, ref, split, takes, seen_perf[sul_rng.integers(len(seen_perf))],
+                                samplers[int(sul_rng.integers(len(samplers)))], int(sul_rng.integers(2**31)),
+                                fps, str(out), settings, choose_room(rooms, split, sul_rng), sul=sul))
     return jobs
 
 
@@ -327,12 +351,13 @@ def build_one(job: Job) -> dict:
     from .violinist import PERFORMERS, perform
 
     row: dict = {"file": None, "piece": job.piece.key, "ref": job.ref, "split": job.split, "take": job.take,
-           "performer": job.performer, "sound": job.sound, "source": job.piece.source, "room": job.room}
+           "performer": job.performer, "sound": job.sound, "source": job.piece.source, "room": job.room,
+           "sul": "" if job.sul is None else L.CLASSES["string"][job.sul]}
     settings = job.audio
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            piece = plan(read_piece(job.piece.source, job.ref), seed=job.seed)
+            piece = plan(read_piece(job.piece.source, job.ref), seed=job.seed, sul=job.sul)
             perf = interpret(piece, seed=job.seed)
         library = None
         if job.sound.startswith(SAMPLER_PREFIX):
@@ -378,6 +403,7 @@ def build_one(job: Job) -> dict:
                 render_info=np.str_(json.dumps({k: v for k, v in render_info.items()
                                                 if k in ("articulations", "max_shift_st")})),
                 repairs=np.str_(json.dumps(piece.meta.get("repairs", []))),
+                sul=np.str_(piece.meta.get("sul", "")),
             )
         os.replace(tmp, final)
     finally:
@@ -436,6 +462,9 @@ def summarise(rows: list[dict], pieces: list[PieceRef], elapsed: float) -> dict:
         "splits": per_split,
         "performers": dict(Counter(r["performer"] for r in ok)),
         "sounds": dict(Counter(r["sound"] for r in ok)),
+        "sul": {"takes": sum(bool(r.get("sul")) for r in ok),
+                "minutes": round(sum(r["seconds"] for r in ok if r.get("sul")) / 60, 2),
+                "strings": dict(Counter(r["sul"] for r in ok if r.get("sul")))},
         "skipped": len(skipped),
         "skipped_why": [f"{r['ref']}: {r['reason']}" for r in skipped],
         "repaired_rows": sum(r.get("repairs", 0) for r in ok),
@@ -559,6 +588,9 @@ def print_summary(s: dict, out: Path) -> None:
         if rooms["kind"] in ("real", "held-out"):
             held = f", {len(rooms['used'])} used, {len(rooms['held_out'])} held out ({rooms['holdout']})"
         print(f"  rooms      {rooms['kind']}{held}; codec {au['codec']['takes']}")
+    if s["sul"]["takes"]:
+        print(f"  sul        {s['sul']['takes']} takes ({s['sul']['minutes']} min) fingered sul a lower string: "
+              + ", ".join(f"{k} {v}" for k, v in sorted(s["sul"]["strings"].items())))
     print(f"  motion: max bone-length deviation {s['max_bone_dev_mm']} mm, "
           f"max joint speed {s['max_joint_speed_mps']} m/s; rows repaired {s['repaired_rows']}")
     print(f"  skipped {s['skipped']}" + ("" if not s["skipped"] else ":"))
@@ -588,6 +620,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                          "third note), SEED/FRACTION, none, or file names (a,b,… or @LIST)")
     ap.add_argument("--sampler-share", type=float, default=SAMPLER_SHARE, metavar="P",
                     help=f"share of --renderer mixed takes played by the sampler (default {SAMPLER_SHARE})")
+    ap.add_argument("--sul-share", type=float, default=SUL_SHARE, metavar="P",
+                    help="share of train/validation renditions with one more take fingered sul G, D or A and "
+                         f"played by the sampler (needs a sampler sound; default {SUL_SHARE})")
     ap.add_argument("--rooms", default=None, choices=("auto", "real", "synthetic", "held-out"),
                     help="room of every take: real impulse responses from --real, synthetic ones, auto "
                          "(real when --real has them; the default), or held-out: the held-out real rooms "
@@ -636,6 +671,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         ap.error("--takes must be at least 1")
     if not 0.0 <= a.sampler_share <= 1.0:
         ap.error("--sampler-share must be in 0..1")
+    if not 0.0 <= a.sul_share <= 1.0:
+        ap.error("--sul-share must be in 0..1")
     if a.codec_probability is not None and not 0.0 <= a.codec_probability <= 1.0:
         ap.error("--codec-probability must be in 0..1")
     return a
@@ -662,7 +699,7 @@ def main(argv=None) -> int:
             rooms = (lib.held_out, ()) if settings.rooms == "held-out" else (lib.train, lib.held_out)
         jobs = make_jobs(pieces, splits, sorted(PERFORMERS), sounds, takes=a.takes, seed=a.seed,
                          fps=a.fps, out=a.out, weights=sound_weights(sounds, a.sampler_share), rooms=rooms,
-                         audio=settings)
+                         audio=settings, sul_share=a.sul_share)
         if a.only_split is not None:  # the plan of the whole build, less the other splits' takes
             jobs = [j for j in jobs if j.split == a.only_split]
             pieces = [p for p in pieces if splits[p.key] == a.only_split]
@@ -691,7 +728,7 @@ def main(argv=None) -> int:
     summary["settings"] = {k: str(v) for k, v in vars(a).items()}
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2))
     with open(a.out / "manifest.csv", "w", newline="") as f:
-        cols = ["file", "split", "piece", "ref", "take", "performer", "sound", "room", "codec", "source",
+        cols = ["file", "split", "piece", "ref", "take", "sul", "performer", "sound", "room", "codec", "source",
                 "status", "seconds", "reason"]
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()

@@ -61,7 +61,7 @@ applies.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -207,6 +207,18 @@ class BowingCosts:
 
 DEFAULT_FINGERING = FingeringCosts()
 DEFAULT_BOWING = BowingCosts()
+
+#: *sul* fingerings (:func:`plan`'s ``sul``): the search with one string preferred and higher positions
+#: cheaper, so that notes from about an octave above the lower strings' open notes are played on them, as a
+#: violinist plays a passage *sul G* for its colour. The annotations rarely go there (YTVF's first eight
+#: pieces, planned with the defaults, put 8 notes 7 or more semitones up the G string and 85 up the D; with
+#: these, 735 up the G, 479 up the D, 1441 up the A), so a model trained on them alone hears every such
+#: real note on the next string up. The weights move about a third of the notes, not all of them.
+SUL_COSTS: dict[int, FingeringCosts] = {
+    L.G: replace(DEFAULT_FINGERING, string_g=-1.5, string_d=-0.3, position=0.2),
+    L.D: replace(DEFAULT_FINGERING, string_d=-1.2, string_g=0.3, position=0.2),
+    L.A: replace(DEFAULT_FINGERING, string_e=1.2, position=0.2),
+}
 
 
 # ------------------------------------------------------------ candidates ---
@@ -786,10 +798,14 @@ def plan(
     slur_prob: float = 0.35,
     fingering_costs: FingeringCosts = DEFAULT_FINGERING,
     bowing_costs: BowingCosts = DEFAULT_BOWING,
+    sul: int | None = None,
 ) -> Piece:
     """Return a new Piece whose every note has string, position, finger and (unless pizz) bow.
 
-    Every value the source annotated is kept; ``slurred`` is planned (seeded by
+    Every value the source annotated is kept, except with ``sul`` (a string code in
+    :data:`SUL_COSTS`): then the annotated string, position and finger are set aside and the
+    fingering is planned anew with that string's costs (``meta["sul"]`` names it), for training
+    audio that plays high notes on the lower strings. ``slurred`` is planned (seeded by
     ``seed``, probability ``slur_prob`` per eligible run) only when no note of
     the piece carries a slur marking. ``meta["planned"]`` holds, per field of
     :data:`PLANNED_FIELDS`, the number of notes whose value the planner chose
@@ -800,6 +816,14 @@ def plan(
     _validate(piece)
     if not 0.0 <= slur_prob <= 1.0:
         raise PieceError(f"slur_prob must be in [0, 1], got {slur_prob}")
+    if sul is not None:
+        if sul not in SUL_COSTS:
+            names = ", ".join(f"{k} = {L.CLASSES['string'][k]}" for k in sorted(SUL_COSTS))
+            raise PieceError(f"sul must be one of the string codes {names}, got {sul!r}")
+        fingering_costs = SUL_COSTS[sul]
+        piece = Piece(name=piece.name, source=piece.source, tempo_bpm=piece.tempo_bpm,
+                      notes=[n.copy(string=None, position=None, finger=None) for n in piece.notes],
+                      meta={**copy.deepcopy(piece.meta), "sul": L.CLASSES["string"][sul]})
     notes = piece.notes
     fing = _plan_fingering(piece, fingering_costs) if notes else []
     if any(n.slurred for n in notes):
