@@ -344,6 +344,27 @@ def test_a_held_out_room_pool_serves_every_take():
     assert len({j.piece.key for j in test}) == sum(v == "test" for v in splits.values())
 
 
+def test_sul_takes_are_sampler_takes_of_train_and_validation_pieces_only():
+    pieces = [B.PieceRef(f"ytvf:p{i}", "ytvf", (f"p{i}.csv",)) for i in range(60)]
+    splits = B.assign_splits(pieces, 0)
+    sounds = ["sampler:iowa", "sampler:iowa-raw", "fluid:violin", "builtin:warm"]
+    args = dict(takes=1, seed=0, fps=60, out="o", weights=B.sound_weights(sounds, 0.5),
+                rooms=(("r2", "r3"), ("r0", "r1")))
+    base = B.make_jobs(pieces, splits, ["a", "b", "c"], sounds, **args)
+    jobs = B.make_jobs(pieces, splits, ["a", "b", "c"], sounds, sul_share=0.5, **args)
+    assert [j for j in jobs if j.sul is None] == base  # every other take exactly as without sul takes
+    sul = [j for j in jobs if j.sul is not None]
+    eligible = sum(v != "test" for v in splits.values())
+    assert 0.3 * eligible < len(sul) < 0.7 * eligible
+    assert all(j.split != "test" and j.sound.startswith("sampler:") and j.room in ("r2", "r3") for j in sul)
+    assert {j.sul for j in sul} == {L.G, L.D, L.A}
+    assert len({j.stem for j in jobs}) == len(jobs) and all("-sul" in j.stem for j in sul)
+    # no sampler in the pool: no sul take (the soundfonts' notes are not true to the string)
+    assert B.make_jobs(pieces, splits, ["a", "b", "c"], ["fluid:violin", "builtin:warm"], sul_share=1.0,
+                       takes=1, seed=0, fps=60, out="o") == B.make_jobs(
+        pieces, splits, ["a", "b", "c"], ["fluid:violin", "builtin:warm"], takes=1, seed=0, fps=60, out="o")
+
+
 def test_held_out_options_are_clear_errors_before_any_work(tmp_path, capsys, real_dir):
     base = ["--ytvf", str(FIXTURES / "ytvf"), "--out", str(tmp_path / "o"), "--real", str(real_dir)]
     assert B.main([*base, "--renderer", "sampler", "--sampler-notes", "held-out"]) == 2

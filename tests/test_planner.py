@@ -345,6 +345,36 @@ def _fixture_tnua() -> list[Piece]:
     return [read_tnua(p) for p in list_tnua(FIXTURES / "tnua")]
 
 
+def test_sul_plans_the_fingering_anew_on_the_lower_strings():
+    """sul G / D / A on the fixture pieces: the annotated fingering is set aside, notes an octave or so up a
+    string move onto the lower strings (measured, of 192 notes, 7+ semitones up the G string: 7 → 130 sul G;
+    up the D: 21 → 127 sul D; up the A: 20 → 16 sul A, which moves notes from the E string to the D)."""
+    refs = _fixture_ytvf() + _fixture_tnua()
+    bare = [P.plan(Piece(r.name, r.source, [n.copy(string=None, position=None, finger=None) for n in r.notes],
+                         meta=r.meta)) for r in refs]
+
+    def up_the_string(pieces, s):
+        return sum(n.string == s and n.pitch - L.OPEN_STRING_MIDI[s] >= 7 for p in pieces for n in p.notes)
+
+    for sul in (L.G, L.D, L.A):
+        outs = [P.plan(r, sul=sul) for r in refs]
+        for r, out in zip(refs, outs, strict=True):
+            assert out.meta["sul"] == L.CLASSES["string"][sul] and out.complete()
+            assert [n.pitch for n in out.notes] == [n.pitch for n in r.notes]
+            assert out.meta["planned"]["finger"] == len(r.notes)  # every fingering planned anew
+            for n in out.notes:
+                if not n.harmonic:
+                    assert (n.string, n.position, n.finger) in P.fingering_candidates(n.pitch), n
+        lower = [s for s in (L.G, L.D, L.A) if s >= sul]  # the sul string and those below it
+        assert sum(up_the_string(outs, s) for s in lower) > 2 * sum(up_the_string(bare, s) for s in lower)
+        assert up_the_string(outs, sul) >= (12 if sul == L.A else 60), sul  # the fixtures rarely go high
+        on_sul = np.mean([n.string == sul for p in outs for n in p.notes])
+        assert on_sul < 0.9, (sul, on_sul)  # a preference, not every playable note
+    assert "sul" not in bare[0].meta and refs[0].notes[0].string is not None  # the input is not changed
+    with pytest.raises(PieceError, match="string codes"):
+        P.plan(refs[0], sul=L.E)
+
+
 def test_candidate_model_covers_the_fixture_annotations():
     """Every placement of the hand-written fixtures, as the readers give it (repaired), is a candidate."""
     ok = total = 0
