@@ -384,3 +384,9 @@ def test_held_out_options_are_clear_errors_before_any_work(tmp_path, capsys, rea
         B.main(["--ytvf", str(FIXTURES / "ytvf"), "--out", str(tmp_path / "o"), "--held-out-timbre"])
     assert "--real DIR" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_codec_summary_line_groups_bitrates_by_codec():
+    assert B.codec_line({"none": 388, "opus@148": 1, "mp3@96": 16, "mp3@160": 23, "opus@64": 2}) == \
+        "mp3 39 (96–160 kbit/s), opus 3 (64–148 kbit/s), none 388"
+    assert B.codec_line({"mp3@128": 2}) == "mp3 2 (128 kbit/s)" and B.codec_line({"none": 3}) == "none 3"

@@ -569,6 +569,20 @@ def resolve_audio(a: argparse.Namespace) -> AudioSettings:
                          float(codec), a.sampler_notes)
 
 
+def codec_line(takes: dict[str, int]) -> str:
+    """``{"mp3@128": 2, "opus@96": 1, "none": 5}`` → "mp3 2 (128 kbit/s), opus 1 (96 kbit/s), none 5"."""
+    kinds: dict[str, list[int]] = {}
+    for key, n in takes.items():
+        codec, _, rate = key.partition("@")
+        kinds.setdefault(codec, []).extend([int(rate)] * n if rate.isdigit() else [0] * n)
+    parts = []
+    for codec, rates in sorted(kinds.items(), key=lambda kv: (kv[0] == "none", kv[0])):
+        rng = "" if codec == "none" else (f" ({min(rates)} kbit/s)" if min(rates) == max(rates)
+                                          else f" ({min(rates)}–{max(rates)} kbit/s)")
+        parts.append(f"{codec} {len(rates)}{rng}")
+    return ", ".join(parts)
+
+
 def print_summary(s: dict, out: Path) -> None:
     print(f"\nbuilt {s['performances']} performances of {s['pieces']} pieces {s['pieces_by_source']}: "
           f"{s['minutes']:.1f} min of audio in {s['elapsed_s']:.0f} s")
@@ -587,7 +601,7 @@ def print_summary(s: dict, out: Path) -> None:
         held = ""
         if rooms["kind"] in ("real", "held-out"):
             held = f", {len(rooms['used'])} used, {len(rooms['held_out'])} held out ({rooms['holdout']})"
-        print(f"  rooms      {rooms['kind']}{held}; codec {au['codec']['takes']}")
+        print(f"  rooms      {rooms['kind']}{held}; codec {codec_line(au['codec']['takes'])}")
     if s["sul"]["takes"]:
         print(f"  sul        {s['sul']['takes']} takes ({s['sul']['minutes']} min) fingered sul a lower string: "
               + ", ".join(f"{k} {v}" for k, v in sorted(s["sul"]["strings"].items())))
