@@ -75,7 +75,7 @@ model: setup data-source
 		--held-out-timbre data/held_out_timbre
 
 # The full training set: every YTVF and TNUA piece and 200 music21 tunes; FluidSynth, built-in and real
-# sampled violin sounds, through real rooms.
+# sampled violin sounds, through real rooms; a share of the sampler takes fingered sul G, D or A.
 data: system-deps setup data-source
 	@[ -d $(DATA)/ytvf ] && [ -d $(DATA)/tnua ] || { echo "data: no YTVF/TNUA annotations at $(DATA):\
 	 run make fetch-data, or pass DATA=/path/to/data"; exit 1; }

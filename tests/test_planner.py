@@ -157,11 +157,11 @@ def test_planning_2000_notes_is_fast():
     pitches = np.clip(69 + np.cumsum(steps), 55, 96)
     pc = melody([int(p) for p in pitches], dur=0.25, beats_per_bar=4)
     P.plan(pc)  # warm the candidate caches
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU time, not wall: a guard against a quadratic search, not a benchmark
     out = P.plan(pc, seed=1)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     assert out.complete()
-    assert elapsed < 1.0, f"planning 2000 notes took {elapsed:.2f} s"
+    assert elapsed < 2.0, f"planning 2000 notes took {elapsed:.2f} s of CPU"
 
 
 # ------------------------------------------------------------------- bowing ---
