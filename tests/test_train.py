@@ -202,3 +202,20 @@ def test_lookahead_alignment_of_the_motion_stage():
     # outputs of a look-ahead-k model (row t = frame t - k) re-aligned to the frames
     out = np.r_[np.zeros(k), frames[: T - k]]
     np.testing.assert_array_equal(TR.align_lookahead(out, k)[: T - k], frames[: T - k])
+
+
+def test_normalisation_stats_equal_those_of_the_whole_split_at_once():
+    """Stats are taken take by take (no concatenated copy of the split); they equal the direct formulas."""
+    from offline_train.training.data import Stats, Take
+
+    rng = np.random.default_rng(4)
+    takes = [Take(f"t{i}", rng.normal(-4.0, 2.0, (n, 128)).astype(np.float16),
+                  np.zeros((n, 4), np.int8), rng.normal(0.0, 0.3, (n, 75, 3)).astype(np.float32), 60)
+             for i, n in enumerate((50, 7, 300))]
+    st = Stats.from_takes(takes)
+    mel = np.concatenate([t.mel for t in takes]).astype(np.float64)
+    joints = np.concatenate([t.joints for t in takes]).astype(np.float64)
+    np.testing.assert_allclose(st.mel_mean, mel.mean(0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(st.mel_std, mel.std(0) + 1e-3, rtol=1e-6)
+    np.testing.assert_allclose(st.mean_pose, joints.mean(0), atol=1e-7)
+    assert st.pose_scale == pytest.approx(np.std(joints - joints.mean(0)) + 1e-6, rel=1e-9)

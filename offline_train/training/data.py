@@ -118,11 +118,25 @@ class Stats:
 
     @classmethod
     def from_takes(cls, takes: list[Take]) -> Stats:
-        mel = np.concatenate([t.mel for t in takes]).astype(np.float32)
-        joints = np.concatenate([t.joints for t in takes])
-        mean_pose = joints.mean(0)
-        return cls(mel.mean(0).astype(np.float32), (mel.std(0) + 1e-3).astype(np.float32),
-                   mean_pose.astype(np.float32), float(np.std(joints - mean_pose) + 1e-6))
+        """Over every frame of ``takes``, take by take in float64 (two passes: the means, then the squared
+        deviations), so that no copy of the whole split is made: a split of 3 million frames would need
+        about 10 GB more at once for its concatenation and the deviations."""
+        n = sum(len(t) for t in takes)
+        if n == 0:
+            raise DataError("no frames to take the normalisation from")
+        mel_sum = np.zeros(takes[0].mel.shape[1])
+        pose_sum = np.zeros((S.N_JOINTS, 3))
+        for t in takes:
+            mel_sum += t.mel.sum(0, dtype=np.float64)
+            pose_sum += t.joints.sum(0, dtype=np.float64)
+        mel_mean, mean_pose = mel_sum / n, pose_sum / n
+        mel_sq = np.zeros_like(mel_sum)
+        pose_sq = 0.0
+        for t in takes:
+            mel_sq += np.square(t.mel.astype(np.float64) - mel_mean).sum(0)
+            pose_sq += float(np.square(t.joints.astype(np.float64) - mean_pose).sum())
+        return cls(mel_mean.astype(np.float32), (np.sqrt(mel_sq / n) + 1e-3).astype(np.float32),
+                   mean_pose.astype(np.float32), float(np.sqrt(pose_sq / (n * S.N_JOINTS * 3)) + 1e-6))
 
     def to_dict(self) -> dict:
         return {"mel_mean": self.mel_mean.tolist(), "mel_std": self.mel_std.tolist(),
