@@ -25,8 +25,9 @@ string) — and never in a train or validation take: the rooms of ``--room-holdo
 trip realigned to the original timing. With the sampler in the pool, ``--sul-share`` (default 0.4) of
 the train/validation renditions get one more take, its fingering planned anew *sul* G, D or A
 (:data:`.planner.SUL_COSTS`: high notes on the lower strings, which the annotations rarely have) and
-played by the sampler, whose notes are true to the string (``-sulG`` etc. in the file name). ``summary.json`` records all of it under
-``audio``; each file under ``augment``, ``room``, ``sampler_files``, ``note_samples``.
+played by the sampler, whose notes are true to the string (``-sulG`` etc. in the file name).
+``summary.json`` records all of it under ``audio`` (the sul takes under ``sul``); each file under
+``augment``, ``room``, ``sampler_files``, ``note_samples``, ``sul``.
 
 The held-out-timbre test set (``--held-out-timbre``, short for ``--only-split test --renderer sampler
 --sampler-notes held-out --rooms held-out``): the pieces and takes of the test split exactly as a build of
@@ -52,6 +53,7 @@ Keys of each file (arrays, shapes, units):
 ``performer``, ``source``, ``name``, ``piece``, ``split``, ``sound``: str
 ``take``, ``seed``: int; ``tempo_bpm``: float; ``augment``: JSON str
 ``room``         str                 the real room's name ("" for a synthetic room)
+``sul``          str                 "G", "D" or "A" for a sul take, else ""
 ===============  ==================  ===========================================
 
 and what played it: ``sampler_files`` (K,) str, the real note files of the take
@@ -603,8 +605,8 @@ def print_summary(s: dict, out: Path) -> None:
             held = f", {len(rooms['used'])} used, {len(rooms['held_out'])} held out ({rooms['holdout']})"
         print(f"  rooms      {rooms['kind']}{held}; codec {codec_line(au['codec']['takes'])}")
     if s["sul"]["takes"]:
-        print(f"  sul        {s['sul']['takes']} takes ({s['sul']['minutes']} min) fingered sul a lower string: "
-              + ", ".join(f"{k} {v}" for k, v in sorted(s["sul"]["strings"].items())))
+        print(f"  sul        {s['sul']['takes']} takes ({s['sul']['minutes']} min) fingered sul a lower "
+              "string: " + ", ".join(f"{k} {v}" for k, v in sorted(s["sul"]["strings"].items())))
     print(f"  motion: max bone-length deviation {s['max_bone_dev_mm']} mm, "
           f"max joint speed {s['max_joint_speed_mps']} m/s; rows repaired {s['repaired_rows']}")
     print(f"  skipped {s['skipped']}" + ("" if not s["skipped"] else ":"))
@@ -742,8 +744,8 @@ def main(argv=None) -> int:
     summary["settings"] = {k: str(v) for k, v in vars(a).items()}
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2))
     with open(a.out / "manifest.csv", "w", newline="") as f:
-        cols = ["file", "split", "piece", "ref", "take", "sul", "performer", "sound", "room", "codec", "source",
-                "status", "seconds", "reason"]
+        cols = ["file", "split", "piece", "ref", "take", "sul", "performer", "sound", "room", "codec",
+                "source", "status", "seconds", "reason"]
         w = csv.DictWriter(f, cols, extrasaction="ignore")
         w.writeheader()
         w.writerows(sorted(rows, key=lambda r: (r["split"], r["piece"], r["ref"], r["take"])))
