@@ -573,15 +573,18 @@ def resolve_audio(a: argparse.Namespace) -> AudioSettings:
 
 def codec_line(takes: dict[str, int]) -> str:
     """``{"mp3@128": 2, "opus@96": 1, "none": 5}`` → "mp3 2 (128 kbit/s), opus 1 (96 kbit/s), none 5"."""
-    kinds: dict[str, list[int]] = {}
+    counts: Counter[str] = Counter()
+    rates: dict[str, list[int]] = {}
     for key, n in takes.items():
         codec, _, rate = key.partition("@")
-        kinds.setdefault(codec, []).extend([int(rate)] * n if rate.isdigit() else [0] * n)
+        counts[codec] += n
+        if rate.isdigit():
+            rates.setdefault(codec, []).append(int(rate))
     parts = []
-    for codec, rates in sorted(kinds.items(), key=lambda kv: (kv[0] == "none", kv[0])):
-        rng = "" if codec == "none" else (f" ({min(rates)} kbit/s)" if min(rates) == max(rates)
-                                          else f" ({min(rates)}–{max(rates)} kbit/s)")
-        parts.append(f"{codec} {len(rates)}{rng}")
+    for codec in sorted(counts, key=lambda c: (c == "none", c)):
+        r = rates.get(codec)
+        span = "" if not r else f" ({min(r)} kbit/s)" if min(r) == max(r) else f" ({min(r)}–{max(r)} kbit/s)"
+        parts.append(f"{codec} {counts[codec]}{span}")
     return ", ".join(parts)
 
 
