@@ -233,7 +233,9 @@ def main(argv=None) -> int:
             "# The default model's evaluation\n\n"
             f"Trained by `python -m offline_train.pipeline --data {a.data} --steps {a.steps} "
             f"--bf-steps {a.bf_steps} --bf-schedule {a.bf_schedule} --bow-weight {a.bow_weight:g}`; "
-            + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread).\n\n"
+            + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread)"
+               + (f"; kept from an earlier call: {', '.join(k for k, v in secs.items() if not v)}"
+                  if not all(secs.values()) else "") + ".\n\n"
                if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
             + (real_md(real_res) if real_res is not None else "")
             + (held_out_md(hot_res) if hot_res is not None else "")
