@@ -229,14 +229,15 @@ def main(argv=None) -> int:
         shutil.copy(a.runs / "eval" / "eval.json", a.ship / "default.eval-all.json")
         md = (a.runs / "eval" / "eval.md").read_text()
         md_y = (a.runs / "eval-ytvf" / "eval.md").read_text()
+        kept = [name for name, s in secs.items() if not s]  # train_run gives 0 s for a kept run
+        trained = ("the runs were trained by an earlier call (kept).\n\n" if len(kept) == len(secs) else
+                   f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread)"
+                   + (f"; kept from an earlier call: {', '.join(kept)}" if kept else "") + ".\n\n")
         (a.ship / "default.eval.md").write_text(
             "# The default model's evaluation\n\n"
             f"Trained by `python -m offline_train.pipeline --data {a.data} --steps {a.steps} "
             f"--bf-steps {a.bf_steps} --bf-schedule {a.bf_schedule} --bow-weight {a.bow_weight:g}`; "
-            + (f"training wall time {train_wall / 60:.0f} min ({a.jobs} jobs × {a.threads} thread)"
-               + (f"; kept from an earlier call: {', '.join(k for k, v in secs.items() if not v)}"
-                  if not all(secs.values()) else "") + ".\n\n"
-               if any(secs.values()) else "the runs were trained by an earlier call (kept).\n\n")
+            + trained
             + (real_md(real_res) if real_res is not None else "")
             + (held_out_md(hot_res) if hot_res is not None else "")
             + f"## The YTVF test pieces (`default.eval.json`)\n\n{md_y}\n\n"
