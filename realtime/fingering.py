@@ -19,7 +19,10 @@ violinist or a fingering HMM would:
 - **harmonic relatives** (when :attr:`DecoderConfig.harmonic_cost` is finite): a tracker in a reverberant
   room, or on a strong second harmonic, hears a note an octave, a twelfth or two octaves below what
   sounds, or an octave above; the placements of those notes are candidates too, at that extra cost, so
-  that where the network clearly hears another register it is believed.
+  that where the network clearly hears another register it is believed. A frame the tracker is sure of
+  (:attr:`DecoderConfig.harmonic_sure_confidence`) makes them dearer still
+  (:attr:`DecoderConfig.harmonic_sure_extra`): on real violin the tracker's sure notes are right, and its
+  octave slips in reverberant tails come with a lower confidence.
 
 So the emitted fingering always plays the heard note (or, with harmonic relatives, one of those), and
 it changes with the notes, not with every flicker of the posteriors. A pitch is *heard* when the
@@ -77,13 +80,14 @@ _HAND_ST = FG.INDEX_NOMINAL_ST[_P].astype(np.float64)  # where the hand is, semi
 class DecoderConfig:
     """The decoder's costs (in nats, against log posteriors) and timings.
 
-    The defaults were chosen on validation takes (``offline_train.evaluation.decoder_tuning``: the
-    validation split of ``make data``, its first 2 minutes each, the retrained default model) for string,
-    position and finger accuracy with each head's code changes at most 1.25 × the labels', then checked on
-    the real phrases' fingering–pitch consistency (README, *Hearing a real violin*).
+    The defaults were chosen on validation data: the validation takes of ``make data`` (their first 2
+    minutes each, ``offline_train.evaluation.decoder_tuning``, the shipped default model) for string,
+    position and finger accuracy with each head's code changes at most 1.25 × the labels', and among those
+    the real phrases' fingering–pitch consistency (the Coler2011 phrases, validation only; README,
+    *Hearing a real violin*).
     """
 
-    shift: float = 3.0  # a change of hand position
+    shift: float = 6.0  # a change of hand position
     shift_per_st: float = 0.25  # and per semitone the hand travels
     crossing: float = 1.5  # per string crossed
     hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
@@ -93,7 +97,9 @@ class DecoderConfig:
     min_note_s: float = 0.05  # a new pitch replaces the heard note once heard this long (0: at once)
     harmonic_min_note_s: float = 0.05  # … this long when it lies an octave, a twelfth or two octaves away
     harmonic_cost: float = 2.0  # placements of notes a tracker hears as this one cost this (inf: none)
-    smoothing_s: float = 0.2  # string and position posteriors averaged over about this long (0: the frame's)
+    harmonic_sure_confidence: float = 0.97  # … and from this tracker confidence on (1: never) …
+    harmonic_sure_extra: float = 2.0  # … this much more a frame: a sure tracker seldom hears a relative
+    smoothing_s: float = 0.4  # string and position posteriors averaged over about this long (0: the frame's)
     min_confidence: float = 0.5  # a frame's pitch counts as heard from this tracker confidence on
     position_cost: float = 0.05  # per position above the first (the prior when the network is unsure)
     strain_cost: float = 0.5  # per semitone the index sits off its place, and for a contracted/extended hand
@@ -110,8 +116,12 @@ class DecoderConfig:
         if math.isnan(self.harmonic_cost) or self.harmonic_cost < 0:
             raise ValueError(f"decoder harmonic_cost must be a number >= 0 (inf: off), "
                              f"got {self.harmonic_cost!r}")
-        if not 0 <= self.min_confidence <= 1:
-            raise ValueError(f"decoder min_confidence must be in [0, 1], got {self.min_confidence!r}")
+        for name in ("min_confidence", "harmonic_sure_confidence"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"decoder {name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not (math.isfinite(self.harmonic_sure_extra) and self.harmonic_sure_extra >= 0):
+            raise ValueError(f"decoder harmonic_sure_extra must be a finite number >= 0, "
+                             f"got {self.harmonic_sure_extra!r}")
         if not 0 < self.posterior_floor < 1:
             raise ValueError(f"decoder posterior_floor must be in (0, 1), got {self.posterior_floor!r}")
         if not 380.0 <= self.a4_hz <= 480.0:
@@ -137,20 +147,22 @@ def _candidates(pitch: int, cfg: DecoderConfig) -> tuple[np.ndarray, np.ndarray]
 RELATIVES = (12, 19, 24, -12)
 
 
-def _with_relatives(pitch: int, base: dict, cost: float) -> tuple[np.ndarray, np.ndarray]:
+def _with_relatives(pitch: int, base: dict, cost: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The candidates of ``pitch`` and, at ``cost`` more (none when inf), those of the notes a tracker hears
-    as ``pitch`` (:data:`RELATIVES`); a state twice, at its lower cost."""
+    as ``pitch`` (:data:`RELATIVES`); a state twice, at its lower cost. Returns the states, their prior
+    costs and which of them are a relative's."""
     states, prior = base[pitch]
     if not math.isfinite(cost):
-        return states, prior
-    best: dict[int, float] = {}
+        return states, prior, np.zeros(len(states), bool)
+    best: dict[int, tuple[float, bool]] = {}
     for q, extra in [(pitch, 0.0)] + [(pitch + d, cost) for d in RELATIVES]:
         if q in base:
             for st, c in zip(*base[q], strict=True):
                 st, c = int(st), float(c) + extra
-                if c < best.get(st, math.inf):
-                    best[st] = c
-    return np.array(list(best), np.int64), np.array(list(best.values()), np.float64)
+                if c < best.get(st, (math.inf, False))[0]:
+                    best[st] = (c, q != pitch)
+    return (np.array(list(best), np.int64), np.array([c for c, _ in best.values()], np.float64),
+            np.array([r for _, r in best.values()], bool))
 
 
 class FingeringDecoder:
@@ -225,7 +237,7 @@ class FingeringDecoder:
             self.held += 1
             return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
         self.decoded += 1
-        j = self._decode(note, posteriors)
+        j = self._decode(note, posteriors, confidence >= self.cfg.harmonic_sure_confidence)
         return int(_S[j]), int(_P[j]), int(_F[j])
 
     def _heard_note(self, f0_hz: float, confidence: float) -> int | None:
@@ -253,9 +265,11 @@ class FingeringDecoder:
             self._pending = None
         return self.note if self.note in self._cands else None
 
-    def _decode(self, note: int, post: dict[str, np.ndarray]) -> int:
+    def _decode(self, note: int, post: dict[str, np.ndarray], sure: bool = False) -> int:
         cfg, floor = self.cfg, self._log_floor
-        states, prior = self._cands[note]
+        states, prior, relative = self._cands[note]
+        if sure and cfg.harmonic_sure_extra:
+            prior = prior + cfg.harmonic_sure_extra * relative
         s, p, f = _S[states], _P[states], _F[states]
         # each head's log posteriors once (a dozen classes), then gathered for the candidates
         log_s = np.maximum(np.log(np.maximum(post["string"], 1e-30)), floor)

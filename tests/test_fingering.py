@@ -124,6 +124,20 @@ def test_harmonic_relatives_believe_the_network_where_it_hears_another_register(
         DecoderConfig(harmonic_cost=math.nan)
 
 
+def test_a_sure_tracker_makes_the_relatives_dearer():
+    # the same frames: where the tracker is unsure the network's register wins, where it is sure (at or
+    # above harmonic_sure_confidence) the relatives cost harmonic_sure_extra more and the heard note stands
+    cfg = DecoderConfig(harmonic_cost=2.0, harmonic_sure_confidence=0.95, harmonic_sure_extra=20.0)
+    unsure = run(FingeringDecoder(FPS, cfg), [(hz(55), 0.9, post(L.A, 0, 3, sharp=0.95))] * 10)
+    sure = run(FingeringDecoder(FPS, cfg), [(hz(55), 0.99, post(L.A, 0, 3, sharp=0.95))] * 10)
+    assert set(unsure) == {(L.A, 0, 3)}
+    assert all(55 in FG.pitches_of(*g) for g in sure) and {g[0] for g in sure} == {L.G}
+    # no extra cost: the confidence changes nothing
+    free = DecoderConfig(harmonic_cost=2.0, harmonic_sure_confidence=0.95, harmonic_sure_extra=0.0)
+    assert set(run(FingeringDecoder(FPS, free), [(hz(55), 0.99, post(L.A, 0, 3, sharp=0.95))] * 10)) \
+        == {(L.A, 0, 3)}
+
+
 def test_the_string_follows_the_network_among_the_placements_of_the_note():
     # D5 (74) on the D string (4th position, 3rd finger area) vs the A string (1st position, ring)
     for string in (L.A, L.D, L.G):
@@ -218,7 +232,9 @@ def test_the_fingering_row_is_the_one_hot_of_the_codes():
 
 
 @pytest.mark.parametrize("field,value", [("shift", -1.0), ("hysteresis", math.inf), ("min_confidence", 1.5),
-                                         ("posterior_floor", 0.0), ("min_note_s", -0.1)])
+                                         ("posterior_floor", 0.0), ("min_note_s", -0.1),
+                                         ("harmonic_sure_confidence", 1.2), ("harmonic_sure_extra", -1.0),
+                                         ("harmonic_sure_extra", math.inf)])
 def test_bad_settings_are_refused(field, value):
     with pytest.raises(ValueError, match=field):
         DecoderConfig(**{field: value})
