@@ -21,8 +21,8 @@ violinist or a fingering HMM would:
   sounds, or an octave above; the placements of those notes are candidates too, at that extra cost, so
   that where the network clearly hears another register it is believed. A frame the tracker is sure of
   (:attr:`DecoderConfig.harmonic_sure_confidence`) makes them dearer still
-  (:attr:`DecoderConfig.harmonic_sure_extra`): on real violin the tracker's sure notes are right, and its
-  octave slips in reverberant tails come with a lower confidence.
+  (:attr:`DecoderConfig.harmonic_sure_extra`): on real violin the tracker's sure notes are mostly right,
+  and its octave slips in reverberant tails come with a lower confidence.
 
 So the emitted fingering always plays the heard note (or, with harmonic relatives, one of those), and
 it changes with the notes, not with every flicker of the posteriors. A pitch is *heard* when the
@@ -183,7 +183,11 @@ class FingeringDecoder:
         self._keep = math.exp(-1.0 / (self.cfg.smoothing_s * fps)) if self.cfg.smoothing_s > 0 else 0.0
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
         base = {p: _candidates(p, self.cfg) for p in pitches}
-        self._cands = {p: _with_relatives(p, base, self.cfg.harmonic_cost) for p in pitches}
+        # per note: the candidate states, their prior costs, and those costs on a frame the tracker is sure of
+        self._cands = {}
+        for p in pitches:
+            states, prior, relative = _with_relatives(p, base, self.cfg.harmonic_cost)
+            self._cands[p] = (states, prior, prior + self.cfg.harmonic_sure_extra * relative)
         self._log_floor = math.log(self.cfg.posterior_floor)
         self.reset()
 
@@ -267,9 +271,8 @@ class FingeringDecoder:
 
     def _decode(self, note: int, post: dict[str, np.ndarray], sure: bool = False) -> int:
         cfg, floor = self.cfg, self._log_floor
-        states, prior, relative = self._cands[note]
-        if sure and cfg.harmonic_sure_extra:
-            prior = prior + cfg.harmonic_sure_extra * relative
+        states, unsure_prior, sure_prior = self._cands[note]
+        prior = sure_prior if sure else unsure_prior
         s, p, f = _S[states], _P[states], _F[states]
         # each head's log posteriors once (a dozen classes), then gathered for the candidates
         log_s = np.maximum(np.log(np.maximum(post["string"], 1e-30)), floor)
