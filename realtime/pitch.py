@@ -19,7 +19,7 @@ the pitch is as causal as the features). Per frame:
 
 Which tracker runs here was chosen by measurement on real violin recordings
 (``python -m offline_train.evaluation.pitch_trackers``; README, *Pitch in the loop*). The per-frame
-kernel is compiled by numba at import (about 15 µs a frame).
+kernel is compiled by numba at import (a few µs a frame).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class PitchConfig:
             raise ValueError(f"pitch silence_peak must be >= 0, got {self.silence_peak!r}")
 
 
-_SIGNATURE = numba.types.UniTuple(numba.float64, 2)(numba.float32[:], numba.int64, numba.int64, numba.int64,
+_SIGNATURE = numba.types.UniTuple(numba.float64, 2)(numba.float32[::1], numba.int64, numba.int64, numba.int64,
                                                     numba.float64, numba.float64)
 
 
@@ -78,10 +78,14 @@ def _yin(x, window, tau_min, tau_max, threshold, silence_peak):
     raw = np.zeros(tau_max + 2)
     running = 0.0
     best = -1
+    now = x[start:]
     for tau in range(1, tau_max + 2):
+        # the same span ``tau`` earlier, as a view: indices from 0 up let the loop vectorise (``x[j - tau]``
+        # needs numba's negative-index check, which kept it scalar, about 20× slower)
+        then = x[start - tau: n - tau]
         acc = np.float32(0.0)
-        for j in range(start, n):
-            e = x[j] - x[j - tau]
+        for j in range(window):
+            e = now[j] - then[j]
             acc += e * e
         running += acc
         raw[tau] = acc
