@@ -37,7 +37,8 @@ Where none is heard:
 - *a double stop*: the tracker hears one pitch (usually the upper or louder note), and the
   decoder places that one.
 
-numpy only; about 25 µs a frame on the demo (p50, `syncviolin bench` prints it).
+A frame's recursion is one compiled pass (:func:`_viterbi_step`, numba); `syncviolin bench` prints
+the decoder's cost a frame.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from models import fingering as FG
@@ -74,6 +76,8 @@ _S = np.repeat(np.arange(FG.N_STRINGS), L.N_POSITIONS * FG.N_FINGERS)
 _P = np.tile(np.repeat(np.arange(L.N_POSITIONS), FG.N_FINGERS), FG.N_STRINGS)
 _F = np.tile(np.arange(FG.N_FINGERS), FG.N_STRINGS * L.N_POSITIONS)
 _HAND_ST = FG.INDEX_NOMINAL_ST[_P].astype(np.float64)  # where the hand is, semitones above the nut
+_NO_FRAME = np.zeros(0)  # no previous frame of placements …
+_NO_TRANS = np.zeros((0, 0))  # … and so no transitions
 
 
 @dataclass(frozen=True)
@@ -142,6 +146,48 @@ def _candidates(pitch: int, cfg: DecoderConfig) -> tuple[np.ndarray, np.ndarray]
     return np.array(idx, dtype=np.int64), np.array(cost, dtype=np.float64)
 
 
+_POST = (numba.float32[:], numba.float64[:])  # a head's posteriors: as the network gives them, or averaged
+_CODES, _VEC = numba.int64[::1], numba.float64[::1]
+_STEP_SIGNATURES = [numba.int64(ps, pp, pf, numba.float64, _CODES, _CODES, _CODES, _VEC, _VEC,
+                                numba.float64[:, ::1], _VEC)
+                    for ps in _POST for pp in _POST for pf in _POST]
+
+
+@numba.njit(cache=True, nogil=True)
+def _floored_logs(post, floor, out, at):  # pragma: no cover - compiled
+    for c in range(post.shape[0]):
+        out[at + c] = max(math.log(max(float(post[c]), 1e-30)), floor)
+
+
+@numba.njit(_STEP_SIGNATURES, cache=True, nogil=True)
+def _viterbi_step(post_s, post_p, post_f, floor, s, p, f, prior, prev, trans, out):  # pragma: no cover
+    """One frame of the max-product recursion over a note's placements (``s``, ``p``, ``f``: their codes):
+    ``out[j]`` = the floored log posteriors of placement ``j`` − its ``prior`` + max over the previous
+    frame's placements of ``prev[i] − trans[i, j]`` (no previous frame: ``prev`` empty), less the best;
+    returns the best ``j``."""
+    at_p, at_f = post_s.shape[0], post_s.shape[0] + post_p.shape[0]
+    logs = np.empty(at_f + post_f.shape[0])
+    _floored_logs(post_s, floor, logs, 0)
+    _floored_logs(post_p, floor, logs, at_p)
+    _floored_logs(post_f, floor, logs, at_f)
+    best, top = 0, -math.inf
+    for j in range(s.shape[0]):
+        v = logs[s[j]] + logs[at_p + p[j]] + logs[at_f + f[j]] - prior[j]
+        if prev.shape[0]:
+            m = -math.inf
+            for i in range(prev.shape[0]):
+                w = prev[i] - trans[i, j]
+                if w > m:
+                    m = w
+            v += m
+        out[j] = v
+        if v > top:
+            best, top = j, v
+    for j in range(s.shape[0]):
+        out[j] -= top
+    return best
+
+
 #: the pitches a tracker that locks on a harmonic or a subharmonic hears instead of the note, as
 #: (note − heard) semitones: it heard the 2nd, 3rd or 4th subharmonic, or the 2nd harmonic
 RELATIVES = (12, 19, 24, -12)
@@ -183,11 +229,13 @@ class FingeringDecoder:
         self._keep = math.exp(-1.0 / (self.cfg.smoothing_s * fps)) if self.cfg.smoothing_s > 0 else 0.0
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
         base = {p: _candidates(p, self.cfg) for p in pitches}
-        # per note: the candidate states, their prior costs, and those costs on a frame the tracker is sure of
+        # per note: the candidate states, their prior costs, those costs on a frame the tracker is sure of,
+        # and the states' string, position and finger codes
         self._cands = {}
         for p in pitches:
             states, prior, relative = _with_relatives(p, base, self.cfg.harmonic_cost)
-            self._cands[p] = (states, prior, prior + self.cfg.harmonic_sure_extra * relative)
+            self._cands[p] = (states, prior, prior + self.cfg.harmonic_sure_extra * relative,
+                              _S[states].copy(), _P[states].copy(), _F[states].copy())
         self._log_floor = math.log(self.cfg.posterior_floor)
         self.reset()
 
@@ -270,29 +318,20 @@ class FingeringDecoder:
         return self.note if self.note in self._cands else None
 
     def _decode(self, note: int, post: dict[str, np.ndarray], sure: bool = False) -> int:
-        cfg, floor = self.cfg, self._log_floor
-        states, unsure_prior, sure_prior = self._cands[note]
-        prior = sure_prior if sure else unsure_prior
-        s, p, f = _S[states], _P[states], _F[states]
-        # each head's log posteriors once (a dozen classes), then gathered for the candidates
-        log_s = np.maximum(np.log(np.maximum(post["string"], 1e-30)), floor)
-        log_p = np.maximum(np.log(np.maximum(post["position"], 1e-30)), floor)
-        log_f = np.maximum(np.log(np.maximum(post["finger"], 1e-30)), floor)
-        emit = log_s[s] + log_p[p] + log_f[f] - prior
-        if self._prev is None or self._delta is None:
-            delta = emit
-        else:
-            delta = emit + np.max(self._delta[:, None] - self._transitions(self._prev_note, note), axis=0)
-        delta = delta - delta.max()
+        states, unsure_prior, sure_prior, s, p, f = self._cands[note]
+        prev = self._delta if self._prev is not None and self._delta is not None else _NO_FRAME
+        trans = self._transitions(self._prev_note, note) if prev is not _NO_FRAME else _NO_TRANS
+        delta = np.empty(len(states))
+        j = _viterbi_step(post["string"], post["position"], post["finger"], self._log_floor, s, p, f,
+                          sure_prior if sure else unsure_prior, prev, trans, delta)
         self._prev, self._delta, self._prev_note = states, delta, note
-        best = int(states[int(np.argmax(delta))])
+        best = int(states[j])
         if self.chosen is not None and self._chosen_for == note:  # the hysteresis holds within a note
             at = np.flatnonzero(states == self.chosen)
-            if at.size and delta[at[0]] >= -cfg.hysteresis:
+            if at.size and delta[at[0]] >= -self.cfg.hysteresis:
                 return self.chosen
         self.chosen, self._chosen_for = best, note
         return best
-
 
     def _transitions(self, prev_note: int, note: int) -> np.ndarray:
         """The transition costs from the candidates of ``prev_note`` to those of ``note``: they depend on
