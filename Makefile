@@ -21,7 +21,7 @@ APT_PACKAGES := fluidsynth libfluidsynth3 fluid-soundfont-gm timgm6mb-soundfont 
 	musescore-general-soundfont-small libsndfile1 ffmpeg libportaudio2 jackd2 liblo-tools puredata-core \
 	chromium blender
 
-.PHONY: setup system-deps demo test lint clean data held-out-data model fetch-data data-source
+.PHONY: setup system-deps demo test lint clean data held-out-data model remeasure fetch-data data-source
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -72,6 +72,13 @@ model: setup data-source
 	@[ -d data/full/train ] || $(MAKE) data
 	@[ -f data/held_out_timbre/summary.json ] || $(MAKE) held-out-data
 	$(PY) -m offline_train.pipeline --data data/full --runs runs/default --ship models/pretrained --real $(DATA)/real \
+		--held-out-timbre data/held_out_timbre
+
+# The shipped model measured again (real audio, held-out timbre) with the engine's decoder and tracker as
+# they are now; trains nothing.
+remeasure: setup data-source
+	@[ -f data/held_out_timbre/summary.json ] || $(MAKE) held-out-data
+	$(PY) -m offline_train.pipeline --remeasure --ship models/pretrained --real $(DATA)/real \
 		--held-out-timbre data/held_out_timbre
 
 # The full training set: every YTVF and TNUA piece and 200 music21 tunes; FluidSynth, built-in and real

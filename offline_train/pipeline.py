@@ -20,6 +20,10 @@ notes and phrases) and on the held-out timbre (:mod:`offline_train.evaluation.he
 JSON and a Markdown summary there (``models/pretrained`` for the shipped default). ``--jobs``
 runs that many trainings at once, each on ``--threads`` torch threads. A run
 whose checkpoints already exist is kept (delete its folder to retrain).
+
+``--remeasure --ship DIR`` trains nothing: it measures the shipped ``default.onnx`` again on real audio and
+the held-out timbre with the engine as it is now, for a change to the decoder or the tracker (neither is in
+the model file), and replaces those two sections of the shipped evaluation (:func:`remeasure`).
 """
 
 from __future__ import annotations
@@ -137,6 +141,71 @@ def held_out_md(res: dict) -> str:
               f"{q['engine']['bow']:.2f}× |\n\n")
 
 
+def measure_real(model: Path, out: Path, real: Path | None, held_out_timbre: Path,
+                 jobs: int) -> tuple[dict | None, dict | None]:
+    """``model`` (the int8 file) on the real recordings and on the held-out-timbre build, as their
+    sections of ``default.eval.json`` (each None where its data is absent); their files go under ``out``."""
+    real = real or default_data_root() / "real"
+    real_res = None
+    if (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir():
+        print(f"pipeline: the engine on real recordings ({real}) → {out / 'real'}", flush=True)
+        subprocess.check_call(_py("offline_train.evaluation.real_audio", "--model", str(model),
+                                  "--real", str(real), "--out", str(out / "real")))
+        real_res = json.loads((out / "real" / "real_audio.json").read_text())
+    else:
+        print(f"pipeline: no real recordings at {real}: the real-audio measurement is skipped", flush=True)
+    hot_res = None
+    if (held_out_timbre / "summary.json").is_file():
+        res = out / "held_out_timbre.json"
+        print(f"pipeline: the engine on the held-out timbre ({held_out_timbre}) → {res}", flush=True)
+        subprocess.check_call(_py("offline_train.evaluation.held_out_timbre",
+                                  "--data", str(held_out_timbre), "--model", str(model),
+                                  "--jobs", str(max(1, jobs)), "--out", str(res)))
+        hot_res = {k: v for k, v in json.loads(res.read_text()).items() if k != "per_take"}
+    else:
+        print(f"pipeline: no held-out-timbre build at {held_out_timbre}: that measurement is skipped",
+              flush=True)
+    return real_res, hot_res
+
+
+_REAL_HEAD, _YTVF_HEAD = "## Real recordings", "## The YTVF test pieces"
+
+
+def remeasure(ship: Path, out: Path, real: Path | None, held_out_timbre: Path, jobs: int) -> int:
+    """The shipped ``default.onnx`` measured again on real audio and the held-out timbre with the engine as
+    it is now (its decoder, its tracker: neither is in the model file), those two sections of
+    ``default.eval.json`` and ``default.eval.md`` replaced, the rest (the test pieces, as trained) kept."""
+    ev_path, md_path = ship / "default.eval.json", ship / "default.eval.md"
+    for f in (ship / "default.onnx", ev_path, md_path):
+        if not f.is_file():
+            print(f"pipeline: --remeasure: expected {f} (a shipped model and its evaluation)",
+                  file=sys.stderr)
+            return 2
+    md = md_path.read_text()
+    if _REAL_HEAD not in md or _YTVF_HEAD not in md:
+        print(f"pipeline: --remeasure: {md_path} has no '{_REAL_HEAD}' … '{_YTVF_HEAD}' sections to replace",
+              file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    real_res, hot_res = measure_real(ship / "default.onnx", out, real, held_out_timbre, jobs)
+    if real_res is None or hot_res is None:
+        print("pipeline: --remeasure: both the real recordings and the held-out-timbre build are needed",
+              file=sys.stderr)
+        return 2
+    ev = json.loads(ev_path.read_text())
+    ev["real_audio"], ev["held_out_timbre"] = real_res, hot_res
+    ev_path.write_text(json.dumps(ev, indent=1))
+    head, tail = md[:md.index(_REAL_HEAD)], md[md.index(_YTVF_HEAD):]
+    real_head, real_table = real_md(real_res).split("\n\n", 1)
+    note = ("Re-measured after training by `python -m offline_train.pipeline --remeasure`, with the engine's "
+            "decoder and pitch tracker as they are now (neither is in the model file); the test pieces below "
+            "are as measured when the model was trained.\n\n")
+    md_path.write_text(head + real_head + "\n\n" + note + real_table + held_out_md(hot_res) + tail)
+    print(f"pipeline: re-measured {ship / 'default.onnx'}: real_audio and held_out_timbre in {ev_path} and "
+          f"{md_path}", flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m offline_train.pipeline",
                                  description=__doc__.split("\n\n")[0])
@@ -160,7 +229,15 @@ def main(argv=None) -> int:
     ap.add_argument("--held-out-timbre", type=Path, default=Path("data/held_out_timbre"),
                     help="the held-out-timbre build the shipped file is measured on "
                          "(offline_train.dataset.build --held-out-timbre; skipped when absent)")
+    ap.add_argument("--remeasure", action="store_true",
+                    help="train nothing: measure the shipped default.onnx in --ship again on the real "
+                         "recordings and the held-out timbre with the engine as it is now (after a change to "
+                         "the decoder or the tracker), and replace those sections of its evaluation")
     a = ap.parse_args(argv)
+    if a.remeasure:
+        if a.ship is None:
+            ap.error("--remeasure needs --ship DIR (where default.onnx and its evaluation are)")
+        return remeasure(a.ship, a.runs / "remeasure", a.real, a.held_out_timbre, a.jobs)
     if not (a.data / "train").is_dir():
         ap.error(f"{a.data}: no train/ folder; build the data first (make data)")
     a.runs.mkdir(parents=True, exist_ok=True)
@@ -189,27 +266,7 @@ def main(argv=None) -> int:
     for name, p in procs.items():
         if p.wait():
             raise SystemExit(f"pipeline: {name} failed (exit {p.returncode}); see {a.runs / name}.log")
-    real = a.real or default_data_root() / "real"
-    real_res = None
-    if (real / "iowa_violin").is_dir() and (real / "coler2011_violin").is_dir():
-        print(f"pipeline: the engine on real recordings ({real}) → {a.runs / 'real'}", flush=True)
-        subprocess.check_call(_py("offline_train.evaluation.real_audio", "--model",
-                                  str(a.runs / "default.onnx"),
-                                  "--real", str(real), "--out", str(a.runs / "real")))
-        real_res = json.loads((a.runs / "real" / "real_audio.json").read_text())
-    else:
-        print(f"pipeline: no real recordings at {real}: the real-audio measurement is skipped", flush=True)
-    hot_res = None
-    if (a.held_out_timbre / "summary.json").is_file():
-        out = a.runs / "held_out_timbre.json"
-        print(f"pipeline: the engine on the held-out timbre ({a.held_out_timbre}) → {out}", flush=True)
-        subprocess.check_call(_py("offline_train.evaluation.held_out_timbre",
-                                  "--data", str(a.held_out_timbre), "--model", str(a.runs / "default.onnx"),
-                                  "--jobs", str(max(1, a.jobs)), "--out", str(out)))
-        hot_res = {k: v for k, v in json.loads(out.read_text()).items() if k != "per_take"}
-    else:
-        print(f"pipeline: no held-out-timbre build at {a.held_out_timbre}: that measurement is skipped",
-              flush=True)
+    real_res, hot_res = measure_real(a.runs / "default.onnx", a.runs, a.real, a.held_out_timbre, a.jobs)
     timing = {"train_wall_s": round(train_wall, 1), "jobs": a.jobs, "threads": a.threads, "steps": a.steps,
               "bf_steps": a.bf_steps, "bf_schedule": a.bf_schedule,
               "run_s": {k: round(v, 1) for k, v in secs.items()},

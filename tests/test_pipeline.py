@@ -66,6 +66,22 @@ def test_pipeline_trains_evaluates_exports_and_ships(ytvf_tiny, held_out_build, 
         "string", "position", "finger"}
     assert "## The held-out timbre" in md and "| string |" in md
     assert "--bf-steps 6 --bf-schedule cosine --bow-weight 3" in md and "default.onnx (model file)" in md
+    # --remeasure: the shipped file measured again with the engine as it is, those sections replaced
+    if has_real:
+        before_md = md
+        for _ in range(2):  # twice: the card's note is not repeated
+            assert PL.main(["--remeasure", "--ship", str(ship), "--runs", str(runs), "--real", str(real),
+                            "--held-out-timbre", str(held_out_build)]) == 0
+        again = json.loads((ship / "default.eval.json").read_text())
+        assert again["real_audio"]["real_notes"]["notes"] == shipped["real_audio"]["real_notes"]["notes"]
+        assert again["held_out_timbre"]["pooled"] == shipped["held_out_timbre"]["pooled"]
+        assert {k: v for k, v in again.items() if k not in ("real_audio", "held_out_timbre")} == \
+            {k: v for k, v in shipped.items() if k not in ("real_audio", "held_out_timbre")}
+        md2 = (ship / "default.eval.md").read_text()
+        assert md2.count("--remeasure") == 1 and md2.count("## Real recordings") == 1
+        ytvf = "## The YTVF test pieces"
+        assert md2[md2.index(ytvf):] == before_md[before_md.index(ytvf):]
+    assert PL.main(["--remeasure", "--ship", str(tmp_path / "nothing-shipped")]) == 2
     timing = json.loads((runs / "timing.json").read_text())
     assert timing["steps"] == 4 and set(timing["run_s"]) == {n for n, _ in PL.RUNS}
     # a second call keeps what is trained
