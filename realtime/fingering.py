@@ -22,7 +22,10 @@ violinist or a fingering HMM would:
   that where the network clearly hears another register it is believed. A frame the tracker is sure of
   (:attr:`DecoderConfig.harmonic_sure_confidence`) makes them dearer still
   (:attr:`DecoderConfig.harmonic_sure_extra`): on real violin the tracker's sure notes are mostly right,
-  and its octave slips in reverberant tails come with a lower confidence.
+  and its octave slips in reverberant tails come with a lower confidence — except a note entered by a
+  harmonic leap straight from the note before, which is what a slip sounds like: its relatives keep
+  their plain cost however sure the tracker is (a real B5 on the D string whose tail the tracker hears
+  an octave up stays on the D string).
 
 So the emitted fingering always plays the heard note (or, with harmonic relatives, one of those), and
 it changes with the notes, not with every flicker of the posteriors. A pitch is *heard* when the
@@ -33,7 +36,9 @@ Where none is heard:
 - *silence* (the network's "none" for the string is the likeliest): "none" on every head, after the
   last note's fingering is held for :attr:`DecoderConfig.release_s` (a bow change's gap is no rest);
 - *playing but unheard* (an attack before the tracker locks, a noisy bow change): the last decoded
-  fingering is held for :attr:`DecoderConfig.hold_s`, then the network's own answer per head;
+  fingering is held for :attr:`DecoderConfig.hold_s`, then the network's own answer per head (string and
+  position from the averaged posteriors, :attr:`DecoderConfig.smoothing_s`, the string among the four
+  played; the finger from the frame's own);
 - *a double stop*: the tracker hears one pitch (usually the upper or louder note), and the
   decoder places that one.
 
@@ -93,7 +98,7 @@ class DecoderConfig:
 
     shift: float = 6.0  # a change of hand position
     shift_per_st: float = 0.25  # and per semitone the hand travels
-    crossing: float = 1.5  # per string crossed
+    crossing: float = 1.0  # per string crossed
     hysteresis: float = 1.5  # how much better another placement of the same note must score to take over
     note_hysteresis_st: float = 0.2  # the heard note changes beyond ±(0.5 + this) semitones of it
     hold_s: float = 0.15  # playing but no pitch heard: the last fingering is held this long
@@ -243,6 +248,7 @@ class FingeringDecoder:
         self.note: int | None = None  # the heard note (MIDI)
         self._pending: int | None = None  # a new pitch heard for fewer than min_note_frames …
         self._pending_n = 0  # … this many frames so far
+        self._leapt = False  # the note was entered by a harmonic leap straight from the one before
         self.chosen: int | None = None  # the state emitted last while a note was heard …
         self._chosen_for: int | None = None  # … for this note
         self._avg: dict[str, np.ndarray] | None = None  # the averaged posteriors (smoothing_s > 0)
@@ -280,29 +286,34 @@ class FingeringDecoder:
             if silent:
                 self.note, self.chosen = None, None
                 return L.NONE["string"], L.NONE["position"], L.NONE["finger"]
+            # the network's own answer, string and position from the averaged posteriors the placements are
+            # scored on (where the hand is changes slowly), the string among those played ("none" is last)
             self.fallback += 1
             self.chosen = None
-            return (int(np.argmax(ps)), int(np.argmax(raw["position"])),
-                    int(np.argmax(raw["finger"])))
+            return (int(np.argmax(posteriors["string"][:L.NONE["string"]])),
+                    int(np.argmax(posteriors["position"])), int(np.argmax(raw["finger"])))
         self._unheard = 0
         if self._pending is not None and self.chosen is not None:  # a passing pitch: the note's fingering
             self.held += 1
             return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
         self.decoded += 1
-        j = self._decode(note, posteriors, confidence >= self.cfg.harmonic_sure_confidence)
+        # a note leapt into by an octave, twelfth or two octaves is what a tracker's slip sounds like: however
+        # sure the tracker is of it, its relatives keep their plain cost
+        sure = confidence >= self.cfg.harmonic_sure_confidence and not self._leapt
+        j = self._decode(note, posteriors, sure)
         return int(_S[j]), int(_P[j]), int(_F[j])
 
     def _heard_note(self, f0_hz: float, confidence: float) -> int | None:
         """The note the frame plays: the first pitch after a gap at once; a change of pitch once the new
         one has lasted :attr:`min_note_frames` (the old note is kept until then); None when unheard."""
         if not (f0_hz > 0 and confidence >= self.cfg.min_confidence and math.isfinite(f0_hz)):
-            self.note, self._pending = None, None
+            self.note, self._pending, self._leapt = None, None, False
             return None
         midi = 69.0 + 12.0 * math.log2(f0_hz / self.cfg.a4_hz)
         if LOW_G_FROM <= midi < L.VIOLIN_LOWEST_MIDI:  # a G string tuned low (or baroque pitch): the open G
             midi = float(L.VIOLIN_LOWEST_MIDI)
         if self.note is None:
-            self.note, self._pending = int(round(midi)), None
+            self.note, self._pending, self._leapt = int(round(midi)), None, False
         elif abs(midi - self.note) > 0.5 + self.cfg.note_hysteresis_st:
             new = int(round(midi))
             if new == self._pending:
@@ -312,7 +323,7 @@ class FingeringDecoder:
             leap = abs(new - self.note) in HARMONIC_LEAPS
             need = self.harmonic_min_note_frames if leap else self.min_note_frames
             if self._pending_n >= need:
-                self.note, self._pending = new, None
+                self.note, self._pending, self._leapt = new, None, leap
         else:
             self._pending = None
         return self.note if self.note in self._cands else None

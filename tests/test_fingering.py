@@ -138,6 +138,21 @@ def test_a_sure_tracker_makes_the_relatives_dearer():
         == {(L.A, 0, 3)}
 
 
+def test_a_note_leapt_into_by_an_octave_keeps_its_relatives_however_sure_the_tracker():
+    # B5 (83) on the D string, then the tracker slips an octave up (B6, 95, no D-string placement) and is
+    # sure of it: a leap straight from the note before is what a slip sounds like, so B6's relatives keep
+    # their plain cost and the note stays where the network hears it
+    cfg = DecoderConfig(harmonic_cost=2.0, harmonic_sure_confidence=0.95, harmonic_sure_extra=20.0)
+    net = post(L.D, sharp=0.95)
+    got = run(FingeringDecoder(FPS, cfg), [(hz(83), 0.99, net)] * 20 + [(hz(95), 0.99, net)] * 30)
+    assert {g[0] for g in got} == {L.D} and all(83 in FG.pitches_of(*g) for g in got)
+    # the same B6 entered after a gap is a note of its own: sure, it is placed where B6 is played
+    gap = [(0.0, 0.0, silent())] * (FPS // 2)
+    dec = FingeringDecoder(FPS, cfg)
+    after = run(dec, [(hz(83), 0.99, net)] * 20 + gap + [(hz(95), 0.99, net)] * 30)[-30:]
+    assert dec.note == 95 and all(95 in FG.pitches_of(*g) for g in after)
+
+
 def test_the_string_follows_the_network_among_the_placements_of_the_note():
     # D5 (74) on the D string (4th position, 3rd finger area) vs the A string (1st position, ring)
     for string in (L.A, L.D, L.G):
@@ -178,7 +193,7 @@ def test_shifts_cost_so_the_hand_stays_in_position_when_the_network_is_unsure():
 
 
 def test_unheard_frames_while_playing_hold_then_fall_back_and_silence_is_none():
-    cfg = DecoderConfig(hold_s=0.1)  # 6 frames at 60 fps
+    cfg = DecoderConfig(hold_s=0.1, smoothing_s=0.0)  # 6 frames at 60 fps; each frame's own posteriors
     dec = FingeringDecoder(FPS, cfg)
     playing_d = post(L.D, 5, 4, sharp=0.7)
     got = run(dec, [(hz(71), 0.9, post(L.A, 0, 1))] * 5 + [(0.0, 0.0, playing_d)] * 10
@@ -188,6 +203,21 @@ def test_unheard_frames_while_playing_hold_then_fall_back_and_silence_is_none():
     assert got[11:15] == [(L.D, 5, 4)] * 4  # then the network's own answer
     assert got[15:] == [(L.NONE["string"], L.NONE["position"], L.NONE["finger"])] * 3
     assert (dec.held, dec.fallback, dec.decoded) == (6, 4, 5)
+
+
+def test_the_fallback_takes_string_and_position_from_the_averaged_posteriors():
+    # averaged (smoothing_s): after the hold the string and position follow the network as the average
+    # turns, not at its first frame; the finger at once; a string flickering for a frame moves nothing
+    dec = FingeringDecoder(FPS, DecoderConfig(hold_s=0.1, smoothing_s=0.2))
+    playing_d, flicker = post(L.D, 5, 4, sharp=0.7), post(L.G, 9, 4, sharp=0.7)
+    unheard = [playing_d] * 20 + [flicker] + [playing_d] * 40
+    got = run(dec, [(hz(71), 0.9, post(L.A, 0, 1))] * 30 + [(0.0, 0.0, p) for p in unheard])[36:]
+    assert all(f == 4 for _, _, f in got)  # the finger: the frame's own
+    strings = [s for s, _, _ in got]
+    assert strings[0] == L.A and strings[-1] == L.D and L.G not in strings and L.NONE["string"] not in strings
+    turned = strings.index(L.D)
+    assert 1 <= turned and strings[turned:] == [L.D] * (len(strings) - turned)  # once, and for good
+    assert got[-1] == (L.D, 5, 4) and dec.fallback == len(got)
 
 
 def test_a_release_holds_the_fingering_through_a_short_silence_then_none():
