@@ -81,6 +81,13 @@ _S = np.repeat(np.arange(FG.N_STRINGS), L.N_POSITIONS * FG.N_FINGERS)
 _P = np.tile(np.repeat(np.arange(L.N_POSITIONS), FG.N_FINGERS), FG.N_STRINGS)
 _F = np.tile(np.arange(FG.N_FINGERS), FG.N_STRINGS * L.N_POSITIONS)
 _HAND_ST = FG.INDEX_NOMINAL_ST[_P].astype(np.float64)  # where the hand is, semitones above the nut
+
+
+def _codes(state: int) -> tuple[int, int, int]:
+    """A placement's (string, position, finger) codes."""
+    return int(_S[state]), int(_P[state]), int(_F[state])
+
+
 _NO_FRAME = np.zeros(0)  # no previous frame of placements …
 _NO_TRANS = np.zeros((0, 0))  # … and so no transitions
 
@@ -240,7 +247,7 @@ class FingeringDecoder:
         for p in pitches:
             states, prior, relative = _with_relatives(p, base, self.cfg.harmonic_cost)
             self._cands[p] = (states, prior, prior + self.cfg.harmonic_sure_extra * relative,
-                              _S[states].copy(), _P[states].copy(), _F[states].copy())
+                              _S[states], _P[states], _F[states])
         self._log_floor = math.log(self.cfg.posterior_floor)
         self.reset()
 
@@ -282,7 +289,7 @@ class FingeringDecoder:
             limit = self.release_frames if silent else self.hold_frames
             if self.chosen is not None and self._unheard <= limit:
                 self.held += 1
-                return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
+                return _codes(self.chosen)
             if silent:
                 self.note, self.chosen = None, None
                 return L.NONE["string"], L.NONE["position"], L.NONE["finger"]
@@ -295,13 +302,13 @@ class FingeringDecoder:
         self._unheard = 0
         if self._pending is not None and self.chosen is not None:  # a passing pitch: the note's fingering
             self.held += 1
-            return int(_S[self.chosen]), int(_P[self.chosen]), int(_F[self.chosen])
+            return _codes(self.chosen)
         self.decoded += 1
         # a note leapt into by an octave, twelfth or two octaves is what a tracker's slip sounds like: however
         # sure the tracker is of it, its relatives keep their plain cost
         sure = confidence >= self.cfg.harmonic_sure_confidence and not self._leapt
         j = self._decode(note, posteriors, sure)
-        return int(_S[j]), int(_P[j]), int(_F[j])
+        return _codes(j)
 
     def _heard_note(self, f0_hz: float, confidence: float) -> int | None:
         """The note the frame plays: the first pitch after a gap at once; a change of pitch once the new
