@@ -93,8 +93,8 @@ REAL_NOTES, REAL_ROOMS = "iowa_violin", "rooms"  # folders under --real
 SAMPLER_SHARE = 0.5  # share of takes the sampler plays in --renderer mixed (when --real has the notes)
 #: share of train/validation piece renditions that get one more take, fingered *sul* a lower string
 #: (:data:`.planner.SUL_COSTS`) and played by the sampler, whose notes are true to the string
-SUL_SHARE = 0.4
-SUL_STRINGS = ((L.G, 0.4), (L.D, 0.35), (L.A, 0.25))  # the string of a sul take, and how often
+SUL_SHARE = 0.5
+SUL_STRINGS = ((L.G, 0.35), (L.D, 0.3), (L.A, 0.35))  # the string of a sul take, and how often
 HELD_OUT_ROOM_SHARE = 0.5  # share of test takes in a held-out room
 SAMPLER_NOTES_CHOICES = ("kept", "held-out")  # = render.sampler.SAMPLER_NOTES (not imported at start-up)
 SANITY_MAX_SPEED = 8.0  # m/s, reported per file

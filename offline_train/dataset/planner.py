@@ -218,7 +218,7 @@ DEFAULT_BOWING = BowingCosts()
 SUL_COSTS: dict[int, FingeringCosts] = {
     L.G: replace(DEFAULT_FINGERING, string_g=-1.5, string_d=-0.3, position=0.2),
     L.D: replace(DEFAULT_FINGERING, string_d=-1.2, string_g=0.3, position=0.2),
-    L.A: replace(DEFAULT_FINGERING, string_e=1.2, position=0.2),
+    L.A: replace(DEFAULT_FINGERING, string_e=2.0, position=0.2),
 }
 
 
