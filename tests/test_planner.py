@@ -348,7 +348,7 @@ def _fixture_tnua() -> list[Piece]:
 def test_sul_plans_the_fingering_anew_on_the_lower_strings():
     """sul G / D / A on the fixture pieces: the annotated fingering is set aside, notes an octave or so up a
     string move onto the lower strings (measured, of 192 notes, 7+ semitones up the G string: 7 → 130 sul G;
-    up the D: 21 → 127 sul D; up the A: 20 → 16 sul A, which moves notes from the E string to the D)."""
+    up the D: 21 → 127 sul D; up the A: 20 → 14 sul A, which moves notes from the E string to the D)."""
     refs = _fixture_ytvf() + _fixture_tnua()
     bare = [P.plan(Piece(r.name, r.source, [n.copy(string=None, position=None, finger=None) for n in r.notes],
                          meta=r.meta)) for r in refs]

@@ -212,9 +212,11 @@ DEFAULT_BOWING = BowingCosts()
 #: cheaper, so that notes from about an octave above the lower strings' open notes are played on them, as a
 #: violinist plays a passage *sul G* for its colour. The annotations rarely go there (YTVF's first eight
 #: pieces, planned with the defaults, put 8 notes 7 or more semitones up the G string and 85 up the D; with
-#: these, 735 up the G sul G, 1380 up the D sul D, 1441 up the A sul A), so a model trained on them alone
-#: hears every such real note on the next string up. The weights move a fifth to a third of the notes onto
-#: another string (sul G 19 %, sul D 32 %, sul A 31 % of those pieces' 4957 notes), not all of them.
+#: these, 735 up the G sul G, 1380 up the D sul D, 1779 up the A sul A), so a model trained on them alone
+#: hears every such real note on the next string up. The weights move a fifth to a half of the notes onto
+#: another string (sul G 19 %, sul D 32 %, sul A 54 % of those pieces' 4957 notes), not all of them. The
+#: *sul A* weights push notes off the E string hardest (``string_e`` 2.0; 1.2 moved 31 % and put 1441 up
+#: the A), as the real A-string notes from D♭6 up were heard on the E string.
 SUL_COSTS: dict[int, FingeringCosts] = {
     L.G: replace(DEFAULT_FINGERING, string_g=-1.5, string_d=-0.3, position=0.2),
     L.D: replace(DEFAULT_FINGERING, string_d=-1.2, string_g=0.3, position=0.2),
