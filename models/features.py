@@ -130,15 +130,72 @@ def _mel_log(spec, bins, weights, starts, floor, out):  # pragma: no cover - com
             out[f, b] = math.log(s + floor)
 
 
+@lru_cache(maxsize=8)
+def _fft_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tables of a real FFT of ``n`` = 2^k samples done as a complex FFT of m = n/2 points
+    (:func:`_logmel_frames`): the bit-reversed order of m points, the twiddles e^(−2πik/m) (k < m/2)
+    and e^(−2πik/n) (k ≤ m) that unfold the m-point transform into the n-point one."""
+    m = n // 2
+    bits = m.bit_length() - 1
+    rev = np.array([int(f"{i:0{bits}b}"[::-1], 2) if bits else 0 for i in range(m)], np.int64)
+    return (rev, np.exp(-2j * np.pi * np.arange(m // 2) / m), np.exp(-2j * np.pi * np.arange(m + 1) / n))
+
+
+_FRAMES = numba.types.Array(numba.float64, 2, "A", readonly=True)  # also takes writable and strided views
+
+
+@numba.njit(numba.void(_FRAMES, numba.float64[:], numba.int64[:], numba.complex128[:], numba.complex128[:],
+                       numba.int64[:], numba.float64[:], numba.int64[:], numba.float64, numba.float32[:, :]),
+            cache=True, nogil=True)
+def _logmel_frames(frames, window, rev, tw, tw_n, bins, weights, starts, floor, out):  # pragma: no cover
+    """out[f, b] = log(floor + Σ weights[j]·|X_f[bins[j]]|²), X_f the real FFT of ``frames[f]·window``:
+    an iterative radix-2 complex FFT of the even/odd samples as real/imaginary parts, unfolded
+    (:func:`_fft_tables`). One compiled pass per call: a frame costs a few µs, where numpy's FFT
+    alone costs ~20 µs a call (its per-call overhead; a batch of rows is ~2.5 µs a row)."""
+    m = rev.shape[0]
+    a = np.empty(m, np.complex128)
+    power = np.empty(m + 1)
+    for f in range(out.shape[0]):
+        for i in range(m):
+            r = rev[i]
+            a[r] = complex(frames[f, 2 * i] * window[2 * i], frames[f, 2 * i + 1] * window[2 * i + 1])
+        size = 2
+        while size <= m:
+            half, step = size // 2, m // size
+            for start in range(0, m, size):
+                for k in range(half):
+                    t = tw[k * step] * a[start + k + half]
+                    u = a[start + k]
+                    a[start + k] = u + t
+                    a[start + k + half] = u - t
+            size *= 2
+        for k in range(m + 1):
+            zk = a[k % m]
+            zc = a[(m - k) % m].conjugate()
+            x = 0.5 * (zk + zc) - 0.5j * tw_n[k] * (zk - zc)
+            power[k] = x.real * x.real + x.imag * x.imag
+        for b in range(out.shape[1]):
+            s = 0.0
+            for j in range(starts[b], starts[b + 1]):
+                s += weights[j] * power[bins[j]]
+            out[f, b] = math.log(s + floor)
+
+
 def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     """(F, n_fft) float64 analysis windows → (F, n_mels) float32 log-mel.
 
-    The FFT is numpy's; power, mel bands and log are one compiled pass
-    (:func:`_mel_log`, numba): a frame costs ~10 µs of FFT and ~2 µs besides.
+    For an ``n_fft`` that is a power of two (the contract's 1024), window, FFT, power, mel bands and log are
+    one compiled pass (:func:`_logmel_frames`); otherwise the FFT is numpy's and the rest compiled
+    (:func:`_mel_log`). Either way streaming and offline features go through the same code.
     """
     window, bins, weights, starts = _analysis(cfg)
-    spec = np.fft.rfft(windows * window, axis=-1)  # (F, n_fft//2 + 1) complex128
     out = np.empty((len(windows), cfg.n_mels), np.float32)
+    n = cfg.n_fft
+    if n >= 4 and n & (n - 1) == 0:
+        rev, tw, tw_n = _fft_tables(n)
+        _logmel_frames(windows, window, rev, tw, tw_n, bins, weights, starts, float(cfg.log_floor), out)
+        return out
+    spec = np.fft.rfft(windows * window, axis=-1)  # (F, n_fft//2 + 1) complex128
     _mel_log(spec, bins, weights, starts, float(cfg.log_floor), out)
     return out
 

@@ -186,6 +186,18 @@ def _props_nb(J, local, roll, drop, forward, aim_s, aim_h, bow_len,
         quat_of_matrix_nb(R, brot[t])
 
 
+@numba.njit(cache=True, nogil=True)
+def props_frame_nb(J, vpos, vrot, bpos, brot, vpts, bpts):  # pragma: no cover - compiled
+    """:func:`props` for compiled callers (``realtime.osc.encode``): J (T, 6, 3) float64, the joints of
+    ``_USED`` (:data:`USED_INDEX`), into the outputs of :class:`Props` (T, …) float64, this module's
+    constants built in."""
+    _props_nb(J, VIOLIN_POINTS_LOCAL, ESTIMATE_ROLL_RAD, ESTIMATE_CHIN_DROP, ESTIMATE_CHIN_FORWARD, BOW_AIM_S,
+              BOW_AIM_H, BOW_LENGTH, vpos, vrot, bpos, brot, vpts, bpts)
+
+
+USED_INDEX = _USED_INDEX  # the joints the props are estimated from, in the order props_frame_nb takes them
+
+
 def props(joints: np.ndarray) -> Props:
     """The violin's and the bow's pose from the joints: (T, 75, 3) or (75, 3) native metres → :class:`Props`
     (always with a frame axis). The estimate of :func:`estimate_from_joints` (its docstring), with the

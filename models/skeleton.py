@@ -89,7 +89,9 @@ _AXIS_MAPS = {"zup": ([0, 1, 2], 1.0, 1.0), "unity": ([0, 2, 1], 1.0, -1.0),
               "unreal": ([1, 0, 2], 100.0, -1.0)}
 
 
-def _axis_map(preset: str) -> tuple[list[int], float, float]:
+def axis_map(preset: str) -> tuple[list[int], float, float]:
+    """``preset``'s axes (a permutation of the native x, y, z), unit scale and the permutation's determinant
+    (:func:`convert_coords`, :func:`convert_rotation`)."""
     if preset not in _AXIS_MAPS:
         raise ValueError(f"unknown coordinate preset {preset!r}; expected one of {COORD_PRESETS}")
     return _AXIS_MAPS[preset]
@@ -104,7 +106,7 @@ def convert_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     j = np.asarray(joints)
     if j.shape[-1] != 3:
         raise ValueError(f"expected (..., 3) coordinates, got shape {j.shape}")
-    axes, unit, _ = _axis_map(preset)
+    axes, unit, _ = axis_map(preset)
     if preset == "zup":
         return j
     return j[..., axes] if unit == 1.0 else unit * j[..., axes]
@@ -113,7 +115,7 @@ def convert_coords(joints: np.ndarray, preset: str) -> np.ndarray:
 def native_coords(joints: np.ndarray, preset: str) -> np.ndarray:
     """The inverse of :func:`convert_coords`: ``preset`` (..., 3) → native metres."""
     j = np.asarray(joints)
-    axes, unit, _ = _axis_map(preset)
+    axes, unit, _ = axis_map(preset)
     if preset == "zup":
         return j
     return j[..., axes] if unit == 1.0 else j[..., axes] / unit
@@ -131,7 +133,7 @@ def convert_rotation(quaternions: np.ndarray, preset: str) -> np.ndarray:
     q = np.asarray(quaternions)
     if q.shape[-1] != 4:
         raise ValueError(f"expected (..., 4) quaternions (x, y, z, w), got shape {q.shape}")
-    axes, _, det = _axis_map(preset)
+    axes, _, det = axis_map(preset)
     if preset == "zup":
         return q
     out = np.empty_like(q)

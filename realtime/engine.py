@@ -64,7 +64,6 @@ CATCH_UP_FRAMES = 4.0  # a stale backlog is still answered when that takes at mo
 LOAD_WINDOW = 64  # chunks whose compute time per audio second give the engine's recent pace
 SWITCH_INTERVAL_S = 0.001  # s, the interpreter's thread switch interval while streaming (default 5 ms)
 SILENCE_LOG = math.log(1e-6)  # the log-mel of digital silence (models.features LOG_FLOOR)
-_HEAD_ROWS = np.arange(len(L.HEADS))  # one row per head of a frame's side-by-side posteriors
 
 
 def prepare_for_realtime(switch_interval_s: float | None = SWITCH_INTERVAL_S) -> None:
@@ -349,6 +348,7 @@ class Engine:
         detect, ring, hold, pring = self.onsets.push, self._onset_ring, self.held.push, self._pitch_ring
         decode, step, row, prev = self.decoder.push, self.stepper.step, self._fingering, self._prev_heads
         none_s, none_p, none_f = L.NONE["string"], L.NONE["position"], L.NONE["finger"]
+        n_bow = L.N_CLASSES["bow"]
         for i in range(n):
             f_in = self._frames_in  # input frame of this step
             self._frames_in += 1
@@ -377,10 +377,11 @@ class Engine:
                 joints = smoother(joints, time_s)
             if scale != 1.0:
                 joints = joints * scale
-            bow = int(np.argmax(heads[0, : L.N_CLASSES["bow"]]))
-            codes = np.array([bow, s_code, f_code, p_code], np.int8)
-            conf4 = heads[_HEAD_ROWS, codes]
-            code_rows = [int(c) for c in codes]
+            bow = int(heads[0, :n_bow].argmax())
+            code_rows = [bow, s_code, f_code, p_code]
+            codes = np.array(code_rows, np.int8)
+            conf4 = np.array([heads[0, bow], heads[1, s_code], heads[2, f_code], heads[3, p_code]],
+                             np.float32)
             heard = ring[(f_in - k) % (k + 1)]  # the onset decision of the frame it describes: k frames ago
             onset = heard or self._onset_pending
             frame = Frame(f, time_s, joints, codes, conf4, heads, onset, t_hand, hold(code_rows, heard),

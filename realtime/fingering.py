@@ -165,6 +165,14 @@ _STEP_SIGNATURES = [numba.int64(ps, pp, pf, numba.float64, _CODES, _CODES, _CODE
                     for ps in _POST for pp in _POST for pf in _POST]
 
 
+@numba.njit([numba.void(numba.float64[::1], x, numba.float64) for x in (numba.float32[:], numba.float64[:])],
+            cache=True, nogil=True)
+def _ema(avg, x, keep):  # pragma: no cover - compiled
+    """``avg`` ← keep·avg + (1 − keep)·x, in place (one frame of the posteriors' moving average)."""
+    for c in range(avg.shape[0]):
+        avg[c] = keep * avg[c] + (1.0 - keep) * x[c]
+
+
 @numba.njit(cache=True, nogil=True)
 def _floored_logs(post, floor, out, at):  # pragma: no cover - compiled
     for c in range(post.shape[0]):
@@ -247,7 +255,7 @@ class FingeringDecoder:
         for p in pitches:
             states, prior, relative = _with_relatives(p, base, self.cfg.harmonic_cost)
             self._cands[p] = (states, prior, prior + self.cfg.harmonic_sure_extra * relative,
-                              _S[states], _P[states], _F[states])
+                              _S[states], _P[states], _F[states], {int(st): j for j, st in enumerate(states)})
         self._log_floor = math.log(self.cfg.posterior_floor)
         self.reset()
 
@@ -277,10 +285,8 @@ class FingeringDecoder:
             if self._avg is None:
                 self._avg = {h: np.array(posteriors[h], np.float64) for h in SMOOTHED_HEADS}
             else:
-                k = self._keep
                 for h, a in self._avg.items():
-                    a *= k
-                    a += (1.0 - k) * posteriors[h]
+                    _ema(a, posteriors[h], self._keep)
             posteriors = {**posteriors, **self._avg}
         note = self._heard_note(f0_hz, confidence)
         if note is None:
@@ -336,7 +342,7 @@ class FingeringDecoder:
         return self.note if self.note in self._cands else None
 
     def _decode(self, note: int, post: dict[str, np.ndarray], sure: bool = False) -> int:
-        states, unsure_prior, sure_prior, s, p, f = self._cands[note]
+        states, unsure_prior, sure_prior, s, p, f, where = self._cands[note]
         prev = self._delta if self._prev is not None and self._delta is not None else _NO_FRAME
         trans = self._transitions(self._prev_note, note) if prev is not _NO_FRAME else _NO_TRANS
         delta = np.empty(len(states))
@@ -345,8 +351,8 @@ class FingeringDecoder:
         self._prev, self._delta, self._prev_note = states, delta, note
         best = int(states[j])
         if self.chosen is not None and self._chosen_for == note:  # the hysteresis holds within a note
-            at = np.flatnonzero(states == self.chosen)
-            if at.size and delta[at[0]] >= -self.cfg.hysteresis:
+            at = where.get(self.chosen)
+            if at is not None and delta[at] >= -self.cfg.hysteresis:
                 return self.chosen
         self.chosen, self._chosen_for = best, note
         return best

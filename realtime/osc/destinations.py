@@ -233,9 +233,10 @@ class OscOutput:
     Profiles: each destination gets its own (:attr:`Destination.profile`), else ``profile``; one run may mix
     them (VMC to an avatar app, ``frame`` to TouchDesigner). ``coords`` is the preset of the ``frame`` and
     ``joints`` destinations; ``vmc`` is always in Unity axes. A frame is retargeted
-    (:func:`models.humanoid.bone_locals`) once when a destination is vmc, never otherwise, and the props
-    (:func:`models.instrument.props`) estimated once when one is vmc or frame; both kernels are run once
-    here, so their compiling or cache loading never lands on the first frame. vmc destinations get only
+    (:func:`models.humanoid.bone_locals`) and its props (:func:`models.instrument.props`) estimated once
+    when a destination is vmc, never otherwise (both kernels are run once here, so their compiling or cache
+    loading never lands on the first frame); the frame profile estimates the props inside its compiled
+    encoder (:func:`realtime.osc.encode._frame_profile_nb`, compiled at import). vmc destinations get only
     the VMC messages (no pitch, events or status).
     """
 
@@ -256,8 +257,7 @@ class OscOutput:
             p: FrameEncoder(p, coords) for p in self.groups if p in PROFILES}
         self.vmc = VmcEncoder() if "vmc" in self.groups else None
         if self.vmc is not None:
-            self.vmc.warm_up()  # the kernels compiled or loaded now, not on the first frame
-        if self.vmc is not None or "frame" in self.encoders:
+            self.vmc.warm_up()  # the kernels compiled or loaded now, not on the first frame …
             INS.props(HU.rest_skeleton().positions)  # … and the props' kernel
         self._syncviolin = [k for k in self.links if (k.dest.profile or profile) != "vmc"]
         self._lock = threading.Lock()  # the refresh's: routes are replaced, retired sockets closed
@@ -386,7 +386,6 @@ class OscOutput:
         then bow/string events where the codes changed — or, given ``held`` (4 ints, the engine's held
         codes, :mod:`realtime.events`), where those changed — and the note event when ``onset``."""
         c, p = _check_frame(joints, codes, confidence)
-        props = INS.props(joints) if self.vmc is not None or "frame" in self.encoders else None
         extra: list[bytes] = []
         if pitch is not None:
             extra.append(pitch_datagram(frame, time_s, *pitch))
@@ -398,10 +397,10 @@ class OscOutput:
             extra.append(note_datagram(frame, time_s))
         for profile, links in self.groups.items():
             if profile == "vmc":
-                assert self.vmc is not None and props is not None
-                datagrams = self.vmc.encode(time_s, HU.bone_locals(joints), props)  # retargeted once a frame
+                assert self.vmc is not None
+                datagrams = self.vmc.encode(time_s, HU.bone_locals(joints), INS.props(joints))  # once a frame
             else:
-                datagrams = self.encoders[profile].encode_checked(frame, time_s, joints, c, p, props) + extra
+                datagrams = self.encoders[profile].encode_checked(frame, time_s, joints, c, p) + extra
             self._send(datagrams, links)
 
     def send_note_onset(self, frame: int, time_s: float) -> None:

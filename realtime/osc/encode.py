@@ -12,11 +12,12 @@ import struct
 from collections.abc import Sequence
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 from models import instrument as INS
 from models.labels import CLASSES, HEADS, N_CLASSES, NONE
-from models.skeleton import COORD_PRESETS, N_JOINTS, NAMES, convert_coords, convert_rotation
+from models.skeleton import COORD_PRESETS, N_JOINTS, NAMES, axis_map, convert_coords
 
 MAX_DATAGRAM = 1200  # bytes, every datagram (DESIGN.md §9)
 PROFILES = ("frame", "joints")  # the profiles of the joints (FrameEncoder)
@@ -43,6 +44,7 @@ ADDR_VMC_TIME = "/VMC/Ext/T"
 VMC_TRACKERS = ("violin", "bow")  # the props' tracker names, in the order sent
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+_JOINT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # the compiled frame encoder takes these as is
 _BUNDLE_HEAD = b"#bundle\0"
 _BOW, _STRING = HEADS.index("bow"), HEADS.index("string")
 _N_CODES = tuple(N_CLASSES[h] for h in HEADS)
@@ -144,6 +146,84 @@ def _check_frame(joints: np.ndarray, codes: np.ndarray, confidence: np.ndarray) 
     return cl, p.tolist()
 
 
+def _frame_layout() -> tuple[bytes, bytes, bytes, bytes, bytes, tuple[int, int, int], np.ndarray]:
+    """The ``frame`` profile's fixed parts: the heads of the joints, playing, violin and bow messages and
+    the props bundle's head; where the three datagrams end in their concatenation; and the byte offset
+    there of each 32-bit word :func:`_frame_profile_nb` writes (frame, time, coordinates, codes,
+    confidences, poses)."""
+    joints_head = _osc_string(ADDR_JOINTS, "address") + _pad(b",if" + b"f" * (3 * N_JOINTS))
+    playing_head = _osc_string(ADDR_PLAYING, "address") + _pad(b",ifiiiiffff")
+    violin_head = _osc_string(ADDR_VIOLIN, "address") + _pad(b",if" + b"f" * 7)
+    bow_head = _osc_string(ADDR_BOW, "address") + _pad(b",if" + b"f" * 7)
+    n_joints, n_playing, n_violin, n_bow = (len(joints_head) + 4 * (2 + 3 * N_JOINTS), len(playing_head) + 40,
+                                            len(violin_head) + 36, len(bow_head) + 36)
+    props_head = _BUNDLE_HEAD + struct.pack(">Qi", IMMEDIATELY, n_violin)
+    bow_size = struct.pack(">i", n_bow)
+    props_at = n_joints + n_playing + len(props_head)
+    bow_at = props_at + n_violin + len(bow_size) + len(bow_head)
+    starts = [(len(joints_head), 2 + 3 * N_JOINTS), (n_joints + len(playing_head), 10),
+              (props_at + len(violin_head), 9), (bow_at, 9)]
+    at = np.concatenate([s + 4 * np.arange(n) for s, n in starts]).astype(np.int64)
+    ends = (n_joints, n_joints + n_playing, props_at + n_violin + len(bow_size) + n_bow)
+    return joints_head, playing_head, violin_head, bow_head, props_head, ends, at
+
+
+_FRAME_AT = _frame_layout()[-1]  # a constant of the compiled encoder
+#: per coordinate preset (:data:`COORD_PRESETS` order): its three axes, unit and determinant
+#: (:func:`models.skeleton.axis_map`), a constant of the compiled encoder
+_FRAME_PRESETS = np.array([[*axis_map(c)[0], axis_map(c)[1], axis_map(c)[2]] for c in COORD_PRESETS])
+_FRAME_SIGNATURES = [numba.void(numba.types.Array(t, 2, "C", readonly=True), numba.int64, numba.float64,
+                                numba.int64[::1], numba.float64[::1], numba.int64, numba.uint8[::1])
+                     for t in (numba.float32, numba.float64)]
+
+
+@numba.njit(_FRAME_SIGNATURES, cache=True, nogil=True)
+def _frame_profile_nb(joints, frame, time_s, codes, conf, preset, out):  # pragma: no cover - compiled
+    """The variable 32-bit words of a ``frame``-profile frame, written big-endian into ``out`` (the template
+    of :class:`FrameEncoder`) at :data:`_FRAME_AT`: the joints message (frame, time, 225 coordinates),
+    ``/syncviolin/playing`` (frame, time, 4 codes, 4 confidences), the violin and the bow (frame, time,
+    position, quaternion), their pose estimated here (:func:`models.instrument.props_frame_nb`). ``preset``:
+    the coordinate preset's number in :data:`COORD_PRESETS` (:data:`_FRAME_PRESETS`), with the arithmetic of
+    :func:`models.skeleton.convert_coords` and ``convert_rotation``."""
+    m = _FRAME_PRESETS[preset]
+    a0, a1, a2, unit, det = int(m[0]), int(m[1]), int(m[2]), m[3], m[4]
+    at = _FRAME_AT
+    words = np.empty(at.shape[0], np.float32)
+    u = words.view(np.uint32)
+    for base in (0, 227, 237, 246):  # each message starts with the frame number and the media time
+        u[base] = np.uint32(frame)
+        words[base + 1] = np.float32(time_s)
+    for j in range(joints.shape[0]):
+        words[2 + 3 * j] = np.float32(unit * joints[j, a0])
+        words[3 + 3 * j] = np.float32(unit * joints[j, a1])
+        words[4 + 3 * j] = np.float32(unit * joints[j, a2])
+    for h in range(4):
+        u[229 + h] = np.uint32(codes[h])
+        words[233 + h] = np.float32(conf[h])
+    used = INS.USED_INDEX
+    J = np.empty((1, used.shape[0], 3))
+    for i in range(used.shape[0]):
+        for c in range(3):
+            J[0, i, c] = joints[used[i], c]
+    vpos, vrot, bpos, brot = np.empty((1, 3)), np.empty((1, 4)), np.empty((1, 3)), np.empty((1, 4))
+    INS.props_frame_nb(J, vpos, vrot, bpos, brot, np.empty((1, INS.VIOLIN_POINTS_LOCAL.shape[0], 3)),
+                       np.empty((1, 2, 3)))
+    for base, pos, rot in ((239, vpos, vrot), (248, bpos, brot)):
+        words[base] = np.float32(unit * pos[0, a0])
+        words[base + 1] = np.float32(unit * pos[0, a1])
+        words[base + 2] = np.float32(unit * pos[0, a2])
+        words[base + 3] = np.float32(det * rot[0, a0])
+        words[base + 4] = np.float32(det * rot[0, a1])
+        words[base + 5] = np.float32(det * rot[0, a2])
+        words[base + 6] = np.float32(rot[0, 3])
+    for k in range(u.shape[0]):
+        v, o = u[k], at[k]
+        out[o] = (v >> 24) & 255
+        out[o + 1] = (v >> 16) & 255
+        out[o + 2] = (v >> 8) & 255
+        out[o + 3] = v & 255
+
+
 class FrameEncoder:
     """The per-frame datagrams of one profile and coordinate preset, with their fixed parts precomputed."""
 
@@ -155,16 +235,22 @@ class FrameEncoder:
             raise OscError(f"unknown coordinate preset {coords!r}; expected one of {COORD_PRESETS}")
         self.profile, self.coords = profile, coords
         self._playing_head = _osc_string(ADDR_PLAYING, "address") + _pad(b",ifiiiiffff")
-        self._joints_head = _osc_string(ADDR_JOINTS, "address") + _pad(b",if" + b"f" * (3 * N_JOINTS))
-        _check_size(self._joints_head + bytes(4 * (2 + 3 * N_JOINTS)), "OSC message /syncviolin/joints")
-        self._vals = np.zeros((N_JOINTS, 3), ">f4")  # a frame's coordinates, big-endian float32
-        self._violin_head = _osc_string(ADDR_VIOLIN, "address") + _pad(b",if" + b"f" * 7)
-        self._bow_head = _osc_string(ADDR_BOW, "address") + _pad(b",if" + b"f" * 7)
-        n_violin, n_bow = len(self._violin_head) + 36, len(self._bow_head) + 36  # i f f×7: 36 bytes
-        self._props_head = _BUNDLE_HEAD + struct.pack(">Qi", IMMEDIATELY, n_violin)
-        self._bow_size = struct.pack(">i", n_bow)
         if profile == "joints":
+            self._vals = np.zeros((N_JOINTS, 3), ">f4")  # a frame's coordinates, big-endian float32
             self._layout_joint_bundles()
+        else:
+            self._layout_frame()
+
+    def _layout_frame(self) -> None:
+        """The ``frame`` profile's three datagrams as one byte template, the fixed parts written once
+        (:func:`_frame_layout`); :func:`_frame_profile_nb` writes the rest of each frame into it."""
+        joints, playing, violin, bow, props, ends, _ = _frame_layout()
+        template = (joints + bytes(4 * (2 + 3 * N_JOINTS)) + playing + bytes(40) + props + violin + bytes(36)
+                    + struct.pack(">i", len(bow) + 36) + bow + bytes(36))
+        _check_size(template[:ends[0]], "OSC message /syncviolin/joints")
+        self._frame_template = np.frombuffer(template, np.uint8).copy()
+        self._frame_ends = ends
+        self._frame_preset = COORD_PRESETS.index(self.coords)
 
     def _layout_joint_bundles(self) -> None:
         """Lay the 75 joint messages and the playing message into bundles, once: only floats change."""
@@ -200,29 +286,25 @@ class FrameEncoder:
         c, p = _check_frame(joints, codes, confidence)
         return self.encode_checked(frame, time_s, joints, c, p)
 
-    def props(self, frame: int, time_s: float, props: INS.Props) -> list[bytes]:
-        """``/syncviolin/violin i f f×7`` and ``/syncviolin/bow i f f×7`` of frame 0 of ``props``: frame,
-        time, position x y z, rotation quaternion x y z w, in this encoder's coordinate preset."""
-        out = []
-        for head, pos, rot in ((self._violin_head, props.violin_position, props.violin_rotation),
-                               (self._bow_head, props.bow_position, props.bow_rotation)):
-            xyz = convert_coords(pos[0], self.coords)  # unreal: centimetres
-            q = convert_rotation(rot[0], self.coords)
-            out.append(head + struct.pack(">if7f", frame, time_s, *xyz.tolist(), *q.tolist()))
-        return out
-
     def encode_checked(self, frame: int, time_s: float, joints: np.ndarray, c: list[int],
-                       p: list[float], props: INS.Props | None = None) -> list[bytes]:
-        """:meth:`encode` of a frame already checked by ``_check_frame`` (codes and confidences as lists);
-        ``props``: the frame's :func:`models.instrument.props` (estimated here when not given; the frame
-        profile sends them)."""
+                       p: list[float]) -> list[bytes]:
+        """:meth:`encode` of a frame already checked by ``_check_frame`` (codes and confidences as lists).
+        The ``frame`` profile's datagrams, the props (:func:`models.instrument.props`) included, are one
+        compiled pass (:func:`_frame_profile_nb`), about 4 µs a frame."""
+        if self.profile == "frame":
+            j = joints if joints.dtype in _JOINT_DTYPES and joints.flags.c_contiguous \
+                else np.ascontiguousarray(joints, np.float64)
+            if not 0 <= frame <= _INT32_MAX:
+                raise OscError(f"expected a frame number in 0..{_INT32_MAX}, got {frame}")
+            buf = self._frame_template
+            _frame_profile_nb(j, frame, time_s, np.array(c, np.int64), np.array(p, np.float64),
+                              self._frame_preset, buf)
+            data = buf.tobytes()
+            a, b, _ = self._frame_ends
+            return [data[:a], data[a:b], data[b:]]  # the joints, playing, one bundle: violin, bow
         vals = self._vals
         vals[...] = convert_coords(joints, self.coords)
         playing = self.playing(frame, time_s, c, p)
-        if self.profile == "frame":
-            violin, bow = self.props(frame, time_s, INS.props(joints) if props is None else props)
-            return [self._joints_head + struct.pack(">if", frame, time_s) + vals.tobytes(), playing,
-                    self._props_head + violin + self._bow_size + bow]  # one bundle: violin, bow
         buf = self._template.copy()
         buf[self._dst] = np.frombuffer(vals.tobytes(), dtype=np.uint8)
         buf[self._playing_at:self._playing_at + len(playing)] = np.frombuffer(playing, dtype=np.uint8)
