@@ -86,7 +86,7 @@ def prepare_for_realtime(switch_interval_s: float | None = SWITCH_INTERVAL_S) ->
         sys.setswitchinterval(switch_interval_s)
 
 
-@dataclass
+@dataclass(slots=True)
 class Frame:
     """One answered frame as the sinks get it; joints (75, 3) m native frame, smoothed and height-scaled."""
 
@@ -228,6 +228,7 @@ class Engine:
         self._prev_heads = np.full((len(L.HEADS), HEAD_WIDTH), -1.0, np.float32)  # the frame before's
         for j, h in enumerate(L.HEADS):
             self._prev_heads[j, : L.N_CLASSES[h]] = np.eye(L.N_CLASSES[h])[L.NONE[h]]
+        self._prev_views = head_views(self._prev_heads)  # by head: views of it, valid while it lives
         self._onset_pending = False  # an onset in a frame decimation did not send: the next sent one has it
         self._catching_up_since: float | None = None  # when the stale chunks answered since a fresh one began
         self._load = Window(LOAD_WINDOW)  # compute s per audio s of the last chunks (the engine's pace)
@@ -347,6 +348,7 @@ class Engine:
         stats, smoother, scale = self.stats, self.smoother, self.scale
         detect, ring, hold, pring = self.onsets.push, self._onset_ring, self.held.push, self._pitch_ring
         decode, step, row, prev = self.decoder.push, self.stepper.step, self._fingering, self._prev_heads
+        prev_views = self._prev_views
         none_s, none_p, none_f = L.NONE["string"], L.NONE["position"], L.NONE["finger"]
         n_bow = L.N_CLASSES["bow"]
         for i in range(n):
@@ -359,7 +361,7 @@ class Engine:
             if f_in < k:
                 s_code, p_code, f_code = none_s, none_p, none_f
             else:
-                s_code, p_code, f_code = decode(f0, conf, head_views(prev))
+                s_code, p_code, f_code = decode(f0, conf, prev_views)
             fingering_row(s_code, p_code, f_code, row[0])
             out = step(mel[i][None], row)
             heads = out.heads[0]

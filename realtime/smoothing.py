@@ -120,21 +120,24 @@ class OneEuro:
             dt = tf - self._t
         dx = self._dx
         if prev is None or dx is None:
-            self._x = a.astype(np.float64)
+            self._x = np.array(a, np.float64, order="C")
             self._dx = np.zeros(a.shape)
+            self._flat_x, self._flat_dx = self._x.reshape(-1), self._dx.reshape(-1)  # views the update writes
             if math.isfinite(tf):
                 self._t = tf
             return self._x.astype(out_dtype)
 
         if a.dtype != np.float32:  # the compiled update takes float32 (the model's joints) or float64
             a = a.astype(np.float64)
-        out = np.empty(a.shape, a.dtype)
-        if not _update(a.reshape(-1), prev.reshape(-1), dx.reshape(-1), dt, float(_alpha(self.d_cutoff, dt)),
-                       self.beta, self.min_cutoff, out.reshape(-1)):
+        out = np.empty(a.size, a.dtype)
+        r = (2.0 * math.pi * dt) * self.d_cutoff  # _alpha(d_cutoff, dt), in plain floats
+        if not _update(a.reshape(-1), self._flat_x, self._flat_dx, dt, r / (r + 1.0), self.beta,
+                       self.min_cutoff, out):
             self.bad_frames += 1  # a NaN or inf: the state is untouched, the last good output stands
             return prev.astype(out_dtype)
         if math.isfinite(tf):
             self._t = tf
+        out = out.reshape(a.shape)
         return out if out.dtype == out_dtype else out.astype(out_dtype)
 
 
