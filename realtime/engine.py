@@ -347,7 +347,7 @@ class Engine:
             end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
         stats, smoother, scale = self.stats, self.smoother, self.scale
         detect, ring, hold, pring = self.onsets.push, self._onset_ring, self.held.push, self._pitch_ring
-        decode, step, row, prev = self.decoder.push, self.stepper.step, self._fingering, self._prev_heads
+        decode, step, row, prev = self.decoder.push, self.stepper.step_frame, self._fingering, self._prev_heads
         prev_views = self._prev_views
         none_s, none_p, none_f = L.NONE["string"], L.NONE["position"], L.NONE["finger"]
         n_bow = L.N_CLASSES["bow"]
@@ -363,8 +363,7 @@ class Engine:
             else:
                 s_code, p_code, f_code = decode(f0, conf, prev_views)
             fingering_row(s_code, p_code, f_code, row[0])
-            out = step(mel[i][None], row)
-            heads = out.heads[0]
+            joints, heads = step(mel[i], row)
             prev[...] = heads
             if f_in < k:
                 continue
@@ -374,7 +373,6 @@ class Engine:
                 time_s = end_s - (tail_samples + (waiting + n - 1 - i + k) * hop) / self.sr
             else:  # flushed frames of a finished file
                 time_s, t_hand = (f + 1) / self.fps, t_took
-            joints = out.joints[0]
             if smoother is not None:
                 joints = smoother(joints, time_s)
             if scale != 1.0:

@@ -228,13 +228,8 @@ class Stepper:
         if len(x) == 1:
             self._mel1[0] = x
             self._fing1[0] = g
-            try:
-                self.session.run_with_iobinding(self._bindings[self._cur])
-            except Exception as e:  # a graph whose output sizes were not known at load
-                raise EngineError(f"{self.path}: one-frame step failed ({type(e).__name__}: "
-                                  f"{str(e).splitlines()[0][:200]}); expected outputs [1, n, C] per head "
-                                  "and joints [1, n, 75, 3] (DESIGN.md §7)") from e
-            result = StepOutput(None, self._joints1.copy(), self._heads1.copy())
+            self._run_bound()
+            return StepOutput(None, self._joints1.copy(), self._heads1.copy())
         else:
             res = self.session.run(self._out_names, {"mel": x[None], "fingering": g[None], **cur})
             n_heads = len(L.HEADS)
@@ -247,3 +242,23 @@ class Stepper:
         self._cur = 1 - self._cur
         self.frames_in += len(x)
         return result
+
+    def step_frame(self, mel: np.ndarray, fingering: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`step` of one frame, for the engine's loop: ``mel`` (n_mels,) and ``fingering`` (1, 24) as
+        the engine makes them (float32; not checked again) → the frame's joints (75, 3) and its heads
+        (4, HEAD_WIDTH) side by side (:class:`StepOutput`), both copies."""
+        self._mel1[0, 0] = mel
+        self._fing1[0] = fingering
+        self._run_bound()
+        return self._joints1[0].copy(), self._heads1[0].copy()
+
+    def _run_bound(self) -> None:
+        """One frame through the bound buffers; the states move on."""
+        try:
+            self.session.run_with_iobinding(self._bindings[self._cur])
+        except Exception as e:  # a graph whose output sizes were not known at load
+            raise EngineError(f"{self.path}: one-frame step failed ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:200]}); expected outputs [1, n, C] per head "
+                              "and joints [1, n, 75, 3] (DESIGN.md §7)") from e
+        self._cur = 1 - self._cur
+        self.frames_in += 1

@@ -1,8 +1,10 @@
 """OSC encoding (the wire format: :mod:`realtime.osc`): messages and bundles, the addresses, and the datagrams
 of the ``frame`` and ``joints`` profiles (:class:`FrameEncoder`), of pitch, events and status.
 
-Encoded with struct/numpy (a frame's datagrams in about 10 µs, the 227-argument joints message in under 1 µs
-once its address and type tags are precomputed; python-osc's builder takes about 0.2 ms for that message).
+The ``frame`` profile's datagrams are one compiled pass (numba, :func:`_frame_profile_nb`: the coordinates,
+codes and props written big-endian into a template whose addresses and type tags are fixed; about 4 µs a
+frame); the rest is struct/numpy (python-osc's builder takes about 0.2 ms for the 227-argument joints
+message alone).
 """
 
 from __future__ import annotations
