@@ -347,8 +347,8 @@ class Engine:
             end_s, t_hand = float(chunk.media_time), float(chunk.t_handover)
         stats, smoother, scale = self.stats, self.smoother, self.scale
         detect, ring, hold, pring = self.onsets.push, self._onset_ring, self.held.push, self._pitch_ring
-        decode, step, row, prev = self.decoder.push, self.stepper.step_frame, self._fingering, self._prev_heads
-        prev_views = self._prev_views
+        decode, step, row = self.decoder.push, self.stepper.step_frame, self._fingering
+        prev, prev_views = self._prev_heads, self._prev_views
         none_s, none_p, none_f = L.NONE["string"], L.NONE["position"], L.NONE["finger"]
         n_bow = L.N_CLASSES["bow"]
         for i in range(n):
