@@ -114,6 +114,11 @@ def test_stepper_carries_state_across_calls(test_models):
         assert np.array_equal(whole.codes()[:, j], whole.posteriors[h].argmax(-1))
         assert np.array_equal(whole.confidence()[:, j], whole.posteriors[h].max(-1))
         assert np.mean(one_codes[:, j] == whole.codes()[:, j]) > 0.99  # ties within 1e-4 may differ
+    st.reset()
+    frames = [st.step_frame(mel[j], fing[j : j + 1]) for j in range(len(mel))]  # the engine's one-frame step
+    np.testing.assert_array_equal(np.stack([j for j, _ in frames]), np.concatenate([o.joints for o in ones]))
+    np.testing.assert_array_equal(np.stack([h for _, h in frames]), np.concatenate([o.heads for o in ones]))
+    assert st.frames_in == len(mel)
     rebuilt = StepOutput(whole.posteriors, whole.joints)  # built from posteriors alone (as offline code does)
     assert np.array_equal(rebuilt.codes(), whole.codes()) and np.array_equal(rebuilt.heads, whole.heads)
     with pytest.raises(ValueError, match=r"expected fingering rows \(3, 24\)"):

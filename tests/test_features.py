@@ -1,10 +1,12 @@
 import numpy as np
 import pytest
 
+from models import features as F
 from models.features import (
     FeatureConfig,
     FeatureError,
     StreamingLogMel,
+    all_finite,
     frame_times,
     logmel,
 )
@@ -106,8 +108,9 @@ def test_config_round_trip():
 
 
 @pytest.mark.filterwarnings("ignore:Empty filters detected")  # librosa's, for the second case: intended
-@pytest.mark.parametrize("cfg", [FeatureConfig(), FeatureConfig(n_mels=256, fmin=0.0, fmax=4000.0)],
-                         ids=["contract", "with-empty-bands"])
+@pytest.mark.parametrize("cfg", [FeatureConfig(), FeatureConfig(n_mels=256, fmin=0.0, fmax=4000.0),
+                                 FeatureConfig(n_fft=2048), FeatureConfig(n_fft=1000)],
+                         ids=["contract", "with-empty-bands", "fft-2048", "fft-1000-numpy"])
 def test_log_mel_equals_librosa_filterbank_power(violin_like, cfg):
     """The sparse filterbank gives what librosa's dense mel spectrogram gives, empty bands included."""
     import librosa
@@ -122,3 +125,34 @@ def test_log_mel_equals_librosa_filterbank_power(violin_like, cfg):
     assert (fb.sum(axis=1) == 0).any() == (cfg.n_mels == 256)  # the second case has empty bands
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours, ref, atol=1e-4)
+
+
+def test_the_compiled_fft_gives_numpys_features(violin_like):
+    """The one-pass kernel (window, radix-2 real FFT, power, mel, log) against numpy's FFT and the same
+    mel pass, on a violin-like signal, on noise and on silence (other FFT sizes, the one that is no power
+    of two through numpy's FFT: against librosa, above)."""
+    cfg = FeatureConfig()
+    rng = np.random.default_rng(3)
+    sig = np.concatenate([violin_like[:24_000], rng.normal(0, 0.3, 12_000), np.zeros(4_000)]).astype(float)
+    views = np.lib.stride_tricks.sliding_window_view(sig, cfg.n_fft)[:: cfg.hop]
+    window, bins, weights, starts = F._analysis(cfg)
+    ref = np.empty((len(views), cfg.n_mels), np.float32)
+    F._mel_log(np.fft.rfft(views * window, axis=-1), bins, weights, starts, float(cfg.log_floor), ref)
+    ours = F._kernel(views, cfg)
+    assert ours.shape == ref.shape and ours.dtype == np.float32
+    assert np.max(np.abs(ours - ref)) <= 1e-5  # float64 sums either way: equal to float32 rounding
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_all_finite_on_chunks_and_other_arrays(dtype):
+    x = np.linspace(-1, 1, 301).astype(dtype)
+    assert all_finite(x) and all_finite(x[::3]) and all_finite(x[:0])
+    for bad in (np.nan, np.inf, -np.inf):
+        y = x.copy()
+        y[157] = bad
+        assert not all_finite(y) and not all_finite(y[1::2])
+    y = x.copy()
+    y.flags.writeable = False
+    assert all_finite(y)
+    assert all_finite(np.ones((3, 4), dtype)) and not all_finite(np.full((2, 2), np.nan, dtype))
+    assert all_finite(np.arange(5)) and all_finite(np.full(4, 3e38, np.float32))  # a sum that overflows

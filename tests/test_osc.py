@@ -154,6 +154,31 @@ def test_frame_profile_datagrams(frame_data):
     np.testing.assert_array_equal(p.params[6:], f32(conf))
 
 
+@pytest.mark.parametrize("preset", ["zup", "unity", "unreal"])
+@pytest.mark.parametrize("layout", ["float32", "float64", "strided"])
+def test_frame_profile_compiled_encoding_equals_the_generic_encoder(frame_data, preset, layout):
+    """The frame profile's one compiled pass (joints, playing, the props bundle) against the generic
+    message and bundle encoders fed the same values, byte for byte, in every coordinate preset."""
+    from models import instrument as INS
+    from models.skeleton import convert_rotation
+
+    joints, codes, conf = frame_data
+    j = {"float32": joints.astype(np.float32), "float64": joints,
+         "strided": np.asfortranarray(joints.astype(np.float32))}[layout]
+    got = osc.datagrams_for_frame(77, 12.345, j, codes, conf, profile="frame", coords=preset)
+    pr = INS.props(np.asarray(j, np.float64) if layout != "float32" else j)
+    xyz = convert_coords(np.asarray(j), preset)
+    want_joints = osc.encode_message("/syncviolin/joints", [77, 12.345, *[float(v) for v in xyz.ravel()]])
+    want_playing = osc.encode_message("/syncviolin/playing", [77, 12.345, *codes.tolist(), *conf.tolist()])
+    props = [osc.encode_message(addr, [77, 12.345, *convert_coords(pos[0], preset).tolist(),
+                                       *convert_rotation(rot[0], preset).tolist()])
+             for addr, pos, rot in (("/syncviolin/violin", pr.violin_position, pr.violin_rotation),
+                                    ("/syncviolin/bow", pr.bow_position, pr.bow_rotation))]
+    assert got == [want_joints, want_playing, osc.encode_bundle(props)]
+    with pytest.raises(OscError, match="frame number"):
+        osc.datagrams_for_frame(2**31, 0.0, j, codes, conf, profile="frame", coords=preset)
+
+
 def test_joints_profile_bundles(frame_data):
     joints, codes, conf = frame_data
     d = osc.datagrams_for_frame(99, 1.5, joints, codes, conf, profile="joints")

@@ -181,3 +181,16 @@ def test_a_finite_sample_whose_sum_overflows_is_still_good():
     big = np.full((75, 3), 1e307)  # finite, but its sum is inf
     with np.errstate(over="ignore"):
         assert np.isfinite(f(big)).all() and np.isfinite(f(big)).all() and f.bad_frames == 0
+
+
+def test_a_first_sample_of_any_memory_layout_starts_the_state():
+    """The state is kept flat (the compiled update writes it in place): a first sample that is a
+    transposed or strided view must give the same stream as a contiguous one."""
+    rng = np.random.default_rng(5)
+    xs = rng.normal(size=(20, 3, 75)).astype(np.float32)
+    a, b = OneEuro(FPS), OneEuro(FPS)
+    out_a = [a(np.ascontiguousarray(x.T)) for x in xs]
+    out_b = [b(x.T) for x in xs]  # (75, 3) views, Fortran order
+    for p, q in zip(out_a, out_b, strict=True):
+        np.testing.assert_array_equal(p, q)
+    assert np.max(np.abs(out_a[-1] - xs[-1].T)) < np.max(np.abs(xs[-1].T - xs[0].T))  # it moved
