@@ -193,6 +193,8 @@ def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     n = cfg.n_fft
     if n >= 4 and n & (n - 1) == 0:
         rev, tw, tw_n = _fft_tables(n)
+        if windows.dtype != np.float64:  # the compiled pass takes float64 (every caller here gives it)
+            windows = windows.astype(np.float64)
         _logmel_frames(windows, window, rev, tw, tw_n, bins, weights, starts, float(cfg.log_floor), out)
         return out
     spec = np.fft.rfft(windows * window, axis=-1)  # (F, n_fft//2 + 1) complex128
