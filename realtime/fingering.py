@@ -250,7 +250,7 @@ class FingeringDecoder:
         pitches = range(L.VIOLIN_LOWEST_MIDI, L.VIOLIN_HIGHEST_MIDI + 1)
         base = {p: _candidates(p, self.cfg) for p in pitches}
         # per note: the candidate states, their prior costs, those costs on a frame the tracker is sure of,
-        # and the states' string, position and finger codes
+        # the states' string, position and finger codes, and where each state stands among them
         self._cands = {}
         for p in pitches:
             states, prior, relative = _with_relatives(p, base, self.cfg.harmonic_cost)
