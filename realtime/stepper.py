@@ -226,10 +226,8 @@ class Stepper:
             raise ValueError(f"expected fingering rows ({len(x)}, {FINGERING_DIM}), got {g.shape}")
         cur, nxt = self._sets[self._cur], self._sets[1 - self._cur]
         if len(x) == 1:
-            self._mel1[0] = x
-            self._fing1[0] = g
-            self._run_bound()
-            return StepOutput(None, self._joints1.copy(), self._heads1.copy())
+            joints, heads = self.step_frame(x[0], g)
+            return StepOutput(None, joints[None], heads[None])
         else:
             res = self.session.run(self._out_names, {"mel": x[None], "fingering": g[None], **cur})
             n_heads = len(L.HEADS)

@@ -148,29 +148,36 @@ def _check_frame(joints: np.ndarray, codes: np.ndarray, confidence: np.ndarray) 
     return cl, p.tolist()
 
 
-def _frame_layout() -> tuple[bytes, bytes, bytes, bytes, bytes, tuple[int, int, int], np.ndarray]:
-    """The ``frame`` profile's fixed parts: the heads of the joints, playing, violin and bow messages and
-    the props bundle's head; where the three datagrams end in their concatenation; and the byte offset
-    there of each 32-bit word :func:`_frame_profile_nb` writes (frame, time, coordinates, codes,
-    confidences, poses)."""
-    joints_head = _osc_string(ADDR_JOINTS, "address") + _pad(b",if" + b"f" * (3 * N_JOINTS))
-    playing_head = _osc_string(ADDR_PLAYING, "address") + _pad(b",ifiiiiffff")
-    violin_head = _osc_string(ADDR_VIOLIN, "address") + _pad(b",if" + b"f" * 7)
-    bow_head = _osc_string(ADDR_BOW, "address") + _pad(b",if" + b"f" * 7)
-    n_joints, n_playing, n_violin, n_bow = (len(joints_head) + 4 * (2 + 3 * N_JOINTS), len(playing_head) + 40,
-                                            len(violin_head) + 36, len(bow_head) + 36)
-    props_head = _BUNDLE_HEAD + struct.pack(">Qi", IMMEDIATELY, n_violin)
-    bow_size = struct.pack(">i", n_bow)
-    props_at = n_joints + n_playing + len(props_head)
-    bow_at = props_at + n_violin + len(bow_size) + len(bow_head)
-    starts = [(len(joints_head), 2 + 3 * N_JOINTS), (n_joints + len(playing_head), 10),
-              (props_at + len(violin_head), 9), (bow_at, 9)]
-    at = np.concatenate([s + 4 * np.arange(n) for s, n in starts]).astype(np.int64)
-    ends = (n_joints, n_joints + n_playing, props_at + n_violin + len(bow_size) + n_bow)
-    return joints_head, playing_head, violin_head, bow_head, props_head, ends, at
+#: the frame profile's 32-bit words (:func:`_frame_profile_nb`), in order: the joints message's frame, time
+#: and coordinates, then ``/syncviolin/playing``'s frame, time, 4 codes and 4 confidences, then the violin's
+#: and the bow's frame, time, position and quaternion; where each message's words start
+_W_PLAYING = 2 + 3 * N_JOINTS
+_W_VIOLIN = _W_PLAYING + 10
+_W_BOW = _W_VIOLIN + 9
+_W_END = _W_BOW + 9
 
 
-_FRAME_AT = _frame_layout()[-1]  # a constant of the compiled encoder
+def _frame_layout() -> tuple[bytes, tuple[int, int, int], np.ndarray]:
+    """The ``frame`` profile's three datagrams as one template (addresses, type tags and the props bundle's
+    head written, every word zero), where each datagram ends in it, and the byte offset there of each
+    32-bit word :func:`_frame_profile_nb` writes. The same for every coordinate preset."""
+    heads = [_osc_string(a, "address") + _pad(tags) for a, tags in (
+        (ADDR_JOINTS, b",if" + b"f" * (3 * N_JOINTS)), (ADDR_PLAYING, b",ifiiiiffff"),
+        (ADDR_VIOLIN, b",if" + b"f" * 7), (ADDR_BOW, b",if" + b"f" * 7))]
+    words = (_W_PLAYING, _W_VIOLIN - _W_PLAYING, _W_BOW - _W_VIOLIN, _W_END - _W_BOW)
+    joints, playing, violin, bow = (h + bytes(4 * n) for h, n in zip(heads, words, strict=True))
+    props = (_BUNDLE_HEAD + struct.pack(">Qi", IMMEDIATELY, len(violin)) + violin
+             + struct.pack(">i", len(bow)) + bow)
+    template = joints + playing + props
+    ends = (len(joints), len(joints) + len(playing), len(template))
+    starts = (len(heads[0]), ends[0] + len(heads[1]), ends[1] + len(_BUNDLE_HEAD) + 12 + len(heads[2]),
+              len(template) - len(bow) + len(heads[3]))
+    at = np.concatenate([s + 4 * np.arange(n) for s, n in zip(starts, words, strict=True)]).astype(np.int64)
+    _check_size(joints, "OSC message /syncviolin/joints")
+    return template, ends, at
+
+
+_FRAME_TEMPLATE, _FRAME_ENDS, _FRAME_AT = _frame_layout()  # _FRAME_AT: a constant of the compiled encoder
 #: per coordinate preset (:data:`COORD_PRESETS` order): its three axes, unit and determinant
 #: (:func:`models.skeleton.axis_map`), a constant of the compiled encoder
 _FRAME_PRESETS = np.array([[*axis_map(c)[0], axis_map(c)[1], axis_map(c)[2]] for c in COORD_PRESETS])
@@ -192,7 +199,7 @@ def _frame_profile_nb(joints, frame, time_s, codes, conf, preset, out):  # pragm
     at = _FRAME_AT
     words = np.empty(at.shape[0], np.float32)
     u = words.view(np.uint32)
-    for base in (0, 227, 237, 246):  # each message starts with the frame number and the media time
+    for base in (0, _W_PLAYING, _W_VIOLIN, _W_BOW):  # each message starts with the frame number and time
         u[base] = np.uint32(frame)
         words[base + 1] = np.float32(time_s)
     for j in range(joints.shape[0]):
@@ -200,8 +207,8 @@ def _frame_profile_nb(joints, frame, time_s, codes, conf, preset, out):  # pragm
         words[3 + 3 * j] = np.float32(unit * joints[j, a1])
         words[4 + 3 * j] = np.float32(unit * joints[j, a2])
     for h in range(4):
-        u[229 + h] = np.uint32(codes[h])
-        words[233 + h] = np.float32(conf[h])
+        u[_W_PLAYING + 2 + h] = np.uint32(codes[h])
+        words[_W_PLAYING + 6 + h] = np.float32(conf[h])
     used = INS.USED_INDEX
     J = np.empty((1, used.shape[0], 3))
     for i in range(used.shape[0]):
@@ -210,7 +217,7 @@ def _frame_profile_nb(joints, frame, time_s, codes, conf, preset, out):  # pragm
     vpos, vrot, bpos, brot = np.empty((1, 3)), np.empty((1, 4)), np.empty((1, 3)), np.empty((1, 4))
     INS.props_frame_nb(J, vpos, vrot, bpos, brot, np.empty((1, INS.VIOLIN_POINTS_LOCAL.shape[0], 3)),
                        np.empty((1, 2, 3)))
-    for base, pos, rot in ((239, vpos, vrot), (248, bpos, brot)):
+    for base, pos, rot in ((_W_VIOLIN + 2, vpos, vrot), (_W_BOW + 2, bpos, brot)):
         words[base] = np.float32(unit * pos[0, a0])
         words[base + 1] = np.float32(unit * pos[0, a1])
         words[base + 2] = np.float32(unit * pos[0, a2])
@@ -244,14 +251,9 @@ class FrameEncoder:
             self._layout_frame()
 
     def _layout_frame(self) -> None:
-        """The ``frame`` profile's three datagrams as one byte template, the fixed parts written once
-        (:func:`_frame_layout`); :func:`_frame_profile_nb` writes the rest of each frame into it."""
-        joints, playing, violin, bow, props, ends, _ = _frame_layout()
-        template = (joints + bytes(4 * (2 + 3 * N_JOINTS)) + playing + bytes(40) + props + violin + bytes(36)
-                    + struct.pack(">i", len(bow) + 36) + bow + bytes(36))
-        _check_size(template[:ends[0]], "OSC message /syncviolin/joints")
-        self._frame_template = np.frombuffer(template, np.uint8).copy()
-        self._frame_ends = ends
+        """The ``frame`` profile's template (:func:`_frame_layout`), this encoder's own copy:
+        :func:`_frame_profile_nb` writes each frame's words into it."""
+        self._frame_template = np.frombuffer(_FRAME_TEMPLATE, np.uint8).copy()
         self._frame_preset = COORD_PRESETS.index(self.coords)
 
     def _layout_joint_bundles(self) -> None:
@@ -302,7 +304,7 @@ class FrameEncoder:
             _frame_profile_nb(j, frame, time_s, np.array(c, np.int64), np.array(p, np.float64),
                               self._frame_preset, buf)
             data = buf.tobytes()
-            a, b, _ = self._frame_ends
+            a, b, _ = _FRAME_ENDS
             return [data[:a], data[a:b], data[b:]]  # the joints, playing, one bundle: violin, bow
         vals = self._vals
         vals[...] = convert_coords(joints, self.coords)
