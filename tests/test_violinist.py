@@ -288,6 +288,44 @@ def test_speed_and_smoothness(motions):
         assert contact_speed.max() < 3.0, name  # bow speed within what détaché reaches
 
 
+def _signed_bends(m: Motion, side: str) -> np.ndarray:
+    """(4, T) each finger's bend (the sin-weighted normals of its two bends) along its hand's knuckle line
+    (pinky → index knuckle)."""
+    j = m.joints.astype(np.float64)
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)  # noqa: E731
+    knuckles = unit(j[:, S.INDEX[f"{side}_index_mcp"]] - j[:, S.INDEX[f"{side}_pinky_mcp"]])
+    out = []
+    for finger in ("index", "middle", "ring", "pinky"):
+        a, b, c, d = (j[:, S.INDEX[f"{side}_{finger}_{x}"]] for x in ("mcp", "pip", "dip", "tip"))
+        d1, d2, d3 = unit(b - a), unit(c - b), unit(d - c)
+        out.append(np.sum((np.cross(d1, d2) + np.cross(d2, d3)) * knuckles, -1))
+    return np.array(out)
+
+
+def test_left_fingers_flex_towards_the_palm(motions):
+    """The left fingers bend in their anatomical plane (hands.flexion_pole), so a finger's bend never turns
+    round across its knuckle line. With a pole fixed in the hand, a finger reaching to the side bent sideways
+    or backwards (a bend of +1.2 along the line, where flexion is −0.2 to −1.3)."""
+    for name, m in motions.items():
+        bends = _signed_bends(m, "l")
+        assert bends.max() < -0.1, (name, bends.max())
+
+
+def test_no_bone_turns_by_more_than_30_degrees_in_a_frame(motions):
+    """Fast shifts, drops and crossings: the hand turns, the fingers move and the thumb slides at bounded
+    speeds (left_hand: FINGER_SPEED_MPS, HAND_TURN_RATE, THUMB_SPEED_MPS, SHIFT_PEAK_MPS), so no humanoid
+    bone's rotation, local or global, turns by more than 30° between frames at 60 fps (it was up to 177°)."""
+    from models import humanoid as H
+
+    for name, m in motions.items():
+        pose = H.retarget(m.joints.astype(np.float64))
+        local = np.degrees(H.quat_angle(pose.rotations[1:], pose.rotations[:-1]))
+        g = H.quat_from_matrix(pose.global_matrices())
+        glob = np.degrees(H.quat_angle(g[1:], g[:-1]))
+        assert local.max() < 30.0, (name, H.BONE_NAMES[local.max(0).argmax()], local.max())
+        assert glob.max() < 30.0, (name, H.BONE_NAMES[glob.max(0).argmax()], glob.max())
+
+
 def test_bow_direction_follows_the_label(motions, labels):
     for name, m in motions.items():
         share, n = bow_agreement(m, labels)

@@ -574,7 +574,9 @@ def pose_right(plan: BowPlan, body: BodyPose, performer: Performer
 
     shoulder, elbow, wrist_reached = _arm(wrist, plan.sigma, progress, body, performer)
     offset = wrist_reached - wrist
+    # in the pizzicato pose the fingers curl into the palm: there they flex anatomically (hands.flexion_pole;
+    # the grip's pole let their bend plane swing round, turning a bone by up to 58° in one frame)
     J = hands.pose_hand("r", wrist_reached, Rh, hl, {f: v + offset for f, v in targets.items()}, poles,
-                        GRIP_DIP_FLEX)
+                        GRIP_DIP_FLEX, flexion=plan.pizz_w)
     J["r_shoulder"], J["r_elbow"], J["r_wrist"] = shoulder, elbow, wrist_reached
     return J, bow

@@ -9,6 +9,8 @@ both. Lengths are fractions of the hand length (wrist → middle fingertip).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 from models import skeleton as S
@@ -68,16 +70,32 @@ def hand_frame_fr(f: np.ndarray, r: np.ndarray, side: str) -> np.ndarray:
     return np.stack([ff, rr, k], axis=-1)
 
 
+def flexion_pole(R: np.ndarray, mcp: np.ndarray, target: np.ndarray, side: str) -> np.ndarray:
+    """(T, 3) the direction a finger's PIP bulges towards when it reaches from ``mcp`` to ``target``
+    (T, 3) m in the hand frame R (T, 3, 3): anatomically, a finger flexes in the plane through the target
+    whose normal is the knuckle line (``r``) made perpendicular to the reach. The bulge is that normal × the
+    reach, turned to the back of the hand (+f for a reach straight down into the palm). A pole fixed in the
+    hand instead lets the bend plane swing round the finger as the target moves to the side, so the finger
+    bends sideways or backwards, and its roll turns by up to 180° from one frame to the next."""
+    u = K.normalize(np.asarray(target, dtype=np.float64) - mcp)
+    r = R[:, :, 1]
+    n = K.normalize(r - K.dot(r, u)[:, None] * u)
+    # the left hand's frame is a mirror of the right's (module doc): the same bulge needs the other order
+    return np.cross(n, u) if side == "l" else np.cross(u, n)
+
+
 def pose_hand(
     side: str, wrist: np.ndarray, R: np.ndarray, hand_length: float, targets: dict[str, np.ndarray],
-    poles: dict[str, np.ndarray], dip_flex: dict[str, float],
+    poles: Mapping[str, np.ndarray | None], dip_flex: dict[str, float], flexion: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Every joint of one hand (T, 3) m, by skeleton name.
 
     wrist (T, 3) m; R (T, 3, 3) hand frame (see module doc); targets: finger →
     (T, 3) world fingertip target; poles: finger → (T, 3) or (3,) world direction
-    the middle knuckle bulges towards; dip_flex: finger → distal-joint flexion
-    (rad, not used for the thumb). Every bone keeps its length exactly.
+    the middle knuckle bulges towards, or None for :func:`flexion_pole` (not for the thumb);
+    dip_flex: finger → distal-joint flexion (rad, not used for the thumb); flexion: (T,)
+    weights that blend the four fingers' given poles into :func:`flexion_pole` (1: all of it). Every bone
+    keeps its length exactly.
     """
     out: dict[str, np.ndarray] = {}
     for finger in FINGERS:
@@ -90,11 +108,21 @@ def pose_hand(
         ph = [x * hand_length for x in PHALANGES[finger]]
         names = JOINT_NAMES[finger]
         if finger == "thumb":
-            ip, tip = K.two_bone_ik(mcp, targets[finger], ph[0], ph[1], poles[finger], SOFT_REACH)
+            thumb_pole = poles[finger]
+            if thumb_pole is None:
+                raise ValueError("the thumb needs a pole (flexion_pole is for the four fingers)")
+            ip, tip = K.two_bone_ik(mcp, targets[finger], ph[0], ph[1], thumb_pole, SOFT_REACH)
             out[f"{side}_thumb_{names[0]}"], out[f"{side}_thumb_{names[1]}"] = ip, tip
         else:
+            pole = poles[finger]
+            if pole is None:
+                pole = flexion_pole(R, mcp, targets[finger], side)
+            elif flexion is not None and np.any(flexion > 0):
+                w = np.asarray(flexion, dtype=np.float64)[:, None]
+                pole = (1.0 - w) * K.normalize(np.broadcast_to(pole, mcp.shape)) + w * flexion_pole(
+                    R, mcp, targets[finger], side)
             pip, dip, tip = K.finger_ik(mcp, targets[finger], (ph[0], ph[1], ph[2]), dip_flex[finger],
-                                        poles[finger], SOFT_REACH)
+                                        pole, SOFT_REACH)
             for nm, p in zip(names, (pip, dip, tip), strict=True):
                 out[f"{side}_{finger}_{nm}"] = p
     for n in out:

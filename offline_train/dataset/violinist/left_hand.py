@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from models import labels as L
@@ -46,13 +47,24 @@ HAND_SLACK_ST = 2.0  # the hand follows the note when it lies further than this 
 # ---------------------------------------------------------------- timing, s ---
 SHIFT_BASE_S, SHIFT_PER_ST_S = 0.06, 0.012  # shift duration = base + per semitone …
 SHIFT_MIN_S, SHIFT_MAX_S = 0.05, 0.20  # … within these bounds (DESIGN.md §8)
-SHIFT_FLOOR_S = 0.03  # when the notes leave less time than SHIFT_MIN_S
+SHIFT_FLOOR_S = 0.03  # when the notes leave less time than SHIFT_MIN_S …
+SHIFT_PEAK_MPS = 1.2  # … but no shift peaks faster than this (a long shift then leaves its note earlier)
 SHIFT_SHARE = 0.5  # a shift takes the gap before the note plus at most this share of the previous note …
 SHIFT_STEAL_S, SHIFT_STEAL_PER_ST_S = 0.05, 0.01  # … and at most this long of it (+ per semitone)
 STRING_MOVE_S = 0.10  # the hand's turn towards another string
 FINGER_DROP_S, FINGER_LIFT_S = 0.045, 0.05
 FINGER_HOLD_GAP_S = 0.06  # the same finger on the same stop again within this stays down
 FINGER_HOP_DEPTH = 0.55  # the same finger to another string without a gap: lifts to this press weight
+# a finger goes down to the string or up from it at most this fast, m/s (the way between its hovering and
+# its pressed place): where the notes leave a drop, a lift or a hop less time than its way needs (fast
+# passages, crossings of several strings), the finger lands late instead of crossing in one frame (where its
+# bones turned by up to 100° from one frame to the next)
+FINGER_SPEED_MPS = 0.35
+THUMB_SPEED_MPS = 1.2  # the thumb along its path beside and under the neck
+# the hand's turn over the violin's shoulder (38° from the low positions to the high ones) and the knuckles'
+# rise over the bout (44 mm) go at most this share of their way a second: a fast shift through them no
+# longer turns the hand by 20° or lifts the knuckles by 1 cm in one frame
+HAND_TURN_RATE = 12.0
 # vibrato: the audio renderer's fades (offline_train.dataset.render), so the fingertip follows the
 # sounding pitch
 
@@ -86,7 +98,6 @@ THUMB_PAD = 0.007  # … its joint this far off the neck's side (the pad between
 THUMB_AHEAD = 0.004  # thumb tip towards the scroll from the index knuckle
 THUMB_HIGH = np.array([-0.006, 0.0, -0.038])  # high positions: under the neck at the heel (l, Δs, h)
 DIP_FLEX = {"index": 0.35, "middle": 0.35, "ring": 0.35, "pinky": 0.30}
-FINGER_POLE_F, FINGER_POLE_K = 1.0, 0.6  # finger knuckles bulge up (f) and out (k)
 THUMB_POLE = np.array([-0.8, 0.3, 0.3])  # in hand-frame (f, r, k) coordinates
 
 # ------------------------------------------------------------------ elbow ---
@@ -106,6 +117,7 @@ class LeftPlan:
     loc_st: np.ndarray  # (T, 4) where each finger presses, semitones above the open string
     loc_sigma: np.ndarray  # (T, 4) on which string level
     vib_m: np.ndarray  # (T,) the pressed fingertip's vibrato along the string, m (+ towards the bridge)
+    t: np.ndarray  # (T,) the frame times, s
 
 
 def _raised_cosine(u: np.ndarray) -> np.ndarray:
@@ -128,14 +140,18 @@ def stop_semitones(tab: NoteTable) -> np.ndarray:
 
 
 def _shift_durations(starts: np.ndarray, prev_ends: np.ndarray, prev_starts: np.ndarray, delta_st: np.ndarray,
-                     scale: float) -> np.ndarray:
+                     scale: float, from_st: np.ndarray) -> np.ndarray:
+    """Shift durations (N,) s for shifts of ``delta_st`` (N,) semitones from ``from_st`` (N,) semitones above
+    the open string, arriving at ``starts``."""
     want = np.clip((SHIFT_BASE_S + SHIFT_PER_ST_S * np.abs(delta_st)) * scale, SHIFT_MIN_S, SHIFT_MAX_S)
     gap = np.maximum(starts - prev_ends, 0.0)
     known = np.isfinite(prev_starts)
     prev_dur = np.where(known, np.where(known, prev_ends, 0.0) - np.where(known, prev_starts, 0.0), np.inf)
     steal = np.minimum(SHIFT_STEAL_S + SHIFT_STEAL_PER_ST_S * np.abs(delta_st),
                        SHIFT_SHARE * np.maximum(prev_dur, 0.0))
-    return np.maximum(np.minimum(want, gap + steal), SHIFT_FLOOR_S)
+    way = np.abs(V.stop_distance(from_st + delta_st) - V.stop_distance(from_st))
+    # a min-jerk move of D in T peaks at 1.875 D / T
+    return np.maximum(np.minimum(want, gap + steal), np.maximum(SHIFT_FLOOR_S, 1.875 * way / SHIFT_PEAK_MPS))
 
 
 def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
@@ -161,7 +177,7 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
         prev_end = np.concatenate([[-np.inf], ev_end[:-1]])
         prev_start = np.concatenate([[-np.inf], ev_start[:-1]])
         d_st = np.diff(np.concatenate([[ev_hand[0]], ev_hand]))
-        dur = _shift_durations(ev_start, prev_end, prev_start, d_st, st.shift_time)
+        dur = _shift_durations(ev_start, prev_end, prev_start, d_st, st.shift_time, ev_hand - d_st)
         hand_st = keyframes(t, ev_start, ev_hand, dur, ev_hand[0])
         dur_s = np.minimum(STRING_MOVE_S, np.maximum(SHIFT_SHARE * (ev_start - prev_start), SHIFT_FLOOR_S))
         hand_sigma = keyframes(t, ev_start, ev_sigma, dur_s, ev_sigma[0])
@@ -216,7 +232,8 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
                     vals += [FINGER_HOP_DEPTH, 1.0]
                     durs += [th, th]
                 mv = float(_shift_durations(np.array([s0[j]]), np.array([f_end]), np.array([f_start]),
-                                            np.array([ns[j] - ns[j - 1]]), st.shift_time)[0])
+                                            np.array([ns[j] - ns[j - 1]]), st.shift_time,
+                                            np.array([ns[j - 1]]))[0])
             if j == 0 or moved:
                 lk.append(s0[j])
                 lv.append((ns[j], sg[j]))
@@ -245,16 +262,82 @@ def plan_left(t: np.ndarray, tab: NoteTable, performer: Performer) -> LeftPlan:
         m = dev_st * V.metres_per_semitone(V.stop_distance(stop_st[i]))
         vib_m[a:b] = np.where(np.abs(m) > np.abs(vib_m[a:b]), m, vib_m[a:b])
     return LeftPlan(hand_st=hand_st, hand_sigma=hand_sigma, press=press, loc_st=loc_st, loc_sigma=loc_sigma,
-                    vib_m=vib_m)
+                    vib_m=vib_m, t=t)
 
 
-def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@numba.njit(numba.float64[:, :](numba.float64[:, :], numba.float64[:]), cache=True)
+def _slew_nb(x, step):  # pragma: no cover - compiled
+    y = x.copy()
+    for i in range(1, y.shape[0]):
+        n = 0.0
+        for k in range(y.shape[1]):
+            n += (y[i, k] - y[i - 1, k]) ** 2
+        n = np.sqrt(n)
+        if n > step[i]:
+            for k in range(y.shape[1]):
+                y[i, k] = y[i - 1, k] + (y[i, k] - y[i - 1, k]) * (step[i] / n)
+    return y
+
+
+def slew_limit(x: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """(T, k) points ``x`` followed causally by a point that moves by at most ``step[i]`` (T,) into frame i:
+    equal to ``x`` wherever it can keep up."""
+    return _slew_nb(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(step, dtype=np.float64))
+
+
+def thumb_local(x_hand: np.ndarray) -> np.ndarray:
+    """(T, 3) the thumb's target in violin-local coordinates for the hand place x (T,) m from the nut: the
+    thumb slides down the neck's side first, then in under it, so its path stays off the neck."""
+    hp = min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))  # as hand_frame_local's
+    x_t = np.clip(x_hand, 0.0, V.STRING_LENGTH)
+    low = np.stack([
+        -V.neck_half_width(x_t) - THUMB_PAD,
+        V.NUT_S - x_t + ANCHOR_BACK + THUMB_AHEAD,
+        V.string_local(1.5, x_t)[..., 2] - THUMB_BELOW,
+    ], axis=-1)
+    heel_s = V.NUT_S - V.NECK_HEEL_X
+    heel_h = V.string_local(1.5, np.full_like(x_t, V.NECK_HEEL_X))[..., 2]
+    high = np.stack([np.full_like(x_t, THUMB_HIGH[0]), np.full_like(x_t, heel_s + 0.012),
+                     heel_h + THUMB_HIGH[2]], axis=-1)
+    w = np.stack([min_jerk(2.0 * hp - 1.0), hp, min_jerk(2.0 * hp)], axis=-1)
+    return low + w * (high - low)
+
+
+def path_follow(x: np.ndarray, t: np.ndarray, path, speed: float) -> np.ndarray:
+    """(T,) a place that follows ``x`` (T,) causally along the curve ``path(x)`` (x (N,) → (N, 3) m) at most
+    ``speed`` m/s along the curve, at the frame times ``t``: equal to ``x`` wherever it can keep up."""
+    grid = np.linspace(min(float(x.min()), 0.0) - 0.01, float(x.max()) + 0.01, 2048)
+    pts = path(grid)
+    slope = np.linalg.norm(np.diff(pts, axis=0), axis=-1) / np.diff(grid)  # m of path per m of x
+    slope = np.maximum(np.concatenate([slope, slope[-1:]]), 1e-3)
+    return _follow_nb(np.ascontiguousarray(x, dtype=np.float64), speed * np.diff(t, prepend=t[0]), grid,
+                      slope)
+
+
+_VEC = numba.float64[:]
+
+
+@numba.njit(_VEC(_VEC, _VEC, _VEC, _VEC), cache=True)
+def _follow_nb(x, way, grid, slope):  # pragma: no cover - compiled
+    y = x.copy()
+    for i in range(1, y.shape[0]):
+        step = way[i] / np.interp(y[i - 1], grid, slope)
+        y[i] = y[i - 1] + min(max(x[i] - y[i - 1], -step), step)
+    return y
+
+
+def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray, t: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left-hand frame in violin-local coordinates for hand place x (T,) m from the nut and string level (T,).
 
-    Returns (index knuckle (T, 3) m, hand frame (T, 3, 3), high-position weight (T,)).
+    With the frame times ``t`` (T,) s, the hand's turn and rise into the high positions follow at most
+    HAND_TURN_RATE. Returns (index knuckle (T, 3) m, hand frame (T, 3, 3), high-position weight (T,)).
     """
     hp = min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))
     rise = min_jerk((x_hand - RISE_START_X) / (RISE_END_X - RISE_START_X))
+    if t is not None:
+        step = np.diff(t, prepend=t[0]) * HAND_TURN_RATE
+        hp, rise = slew_limit(hp[:, None], step)[:, 0], slew_limit(rise[:, None], step)[:, 0]
     f = (1.0 - hp)[:, None] * K.normalize(HAND_F_LOW) + hp[:, None] * K.normalize(HAND_F_HIGH)
     r = (1.0 - hp)[:, None] * K.normalize(HAND_R_LOW) + hp[:, None] * K.normalize(HAND_R_HIGH)
     turn = K.rot_y(-HAND_STRING_TURN_RAD * (sigma - 1.5))  # about the neck (local y); G: fingers further over
@@ -283,35 +366,31 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
     # the fingertip rolls through exactly the pitch's distance; the hand swings round it by the style's width
     hand_vib = st.vibrato_width * plan.vib_m
     x_hand = V.stop_distance(plan.hand_st) + hand_vib
-    knuckle_l, R_l, hp = hand_frame_local(x_hand, plan.hand_sigma)
+    knuckle_l, R_l, hp = hand_frame_local(x_hand, plan.hand_sigma, plan.t)
     R_world = vio.R @ R_l
     knuckle = vio.point(knuckle_l)
     wrist = knuckle - K.apply(R_world, hands.knuckle_local("index", hl))
 
     # fingertip targets: pressed place ↔ hovering place, blended by the press weight
     targets: dict[str, np.ndarray] = {}
-    poles: dict[str, np.ndarray] = {}
+    poles: dict[str, np.ndarray | None] = {}
     for f, name in enumerate(("index", "middle", "ring", "pinky"), start=1):
         w = plan.press[:, f - 1]
         x_press = V.stop_distance(plan.loc_st[:, f - 1]) + plan.vib_m * (w > 0)
-        pressed = vio.string_point(plan.loc_sigma[:, f - 1], x_press, PAD_LIFT)
         x_idle = V.stop_distance(plan.hand_st + V.FINGER_NOMINAL_ST[f]) + hand_vib
-        idle = vio.string_point(plan.hand_sigma, x_idle, HOVER_LIFT)
-        targets[name] = w[:, None] * pressed + (1.0 - w)[:, None] * idle
-        poles[name] = FINGER_POLE_F * R_world[:, :, 0] + FINGER_POLE_K * R_world[:, :, 2]
-    x_t = np.clip(x_hand, 0.0, V.STRING_LENGTH)
-    thumb_low = np.stack([
-        -V.neck_half_width(x_t) - THUMB_PAD,
-        V.NUT_S - x_t + ANCHOR_BACK + THUMB_AHEAD,
-        V.string_local(1.5, x_t)[..., 2] - THUMB_BELOW,
-    ], axis=-1)
-    heel_s = V.NUT_S - V.NECK_HEEL_X
-    heel_h = V.string_local(1.5, np.full_like(x_t, V.NECK_HEEL_X))[..., 2]
-    thumb_high = np.stack([np.full_like(x_t, THUMB_HIGH[0]), np.full_like(x_t, heel_s + 0.012),
-                           heel_h + THUMB_HIGH[2]], axis=-1)
-    # the thumb slides down the neck's side first, then in under it: its path stays off the neck
-    w_thumb = np.stack([min_jerk(2.0 * hp - 1.0), hp, min_jerk(2.0 * hp)], axis=-1)
-    targets["thumb"] = vio.point(thumb_low + w_thumb * (thumb_high - thumb_low))
+        # the fingertip's place in string coordinates (string level, distance from the nut, lift off the
+        # string), blended between pressed and hovering by the press weight: every place on the way is above
+        # the strings. Relative to the hand it moves at most FINGER_SPEED_MPS.
+        rel = np.stack([w * plan.loc_sigma[:, f - 1] + (1.0 - w) * plan.hand_sigma,
+                        w * x_press + (1.0 - w) * x_idle - x_hand,
+                        w * PAD_LIFT + (1.0 - w) * HOVER_LIFT], axis=-1)
+        metric = np.stack([V._spacing(np.clip(x_hand, 0.0, V.STRING_LENGTH)), np.ones(len(w)),
+                           np.ones(len(w))], axis=-1)
+        lim = slew_limit(rel * metric, np.diff(plan.t, prepend=plan.t[0]) * FINGER_SPEED_MPS) / metric
+        targets[name] = vio.string_point(lim[:, 0], x_hand + lim[:, 1], lim[:, 2])
+        poles[name] = None  # the anatomical flexion plane (hands.flexion_pole)
+    # the thumb keeps to its path along the neck (thumb_local), at most THUMB_SPEED_MPS along it
+    targets["thumb"] = vio.point(thumb_local(path_follow(x_hand, plan.t, thumb_local, THUMB_SPEED_MPS)))
     poles["thumb"] = K.apply(R_world, THUMB_POLE)
     J = hands.pose_hand("l", wrist, R_world, hl, targets, poles, DIP_FLEX)
 
