@@ -501,6 +501,15 @@ def retarget(joints: np.ndarray) -> Pose:
     return Pose(root=p[:, 0].copy(), rotations=continuous(q), offsets=offsets)
 
 
+def bone_turns(joints: np.ndarray) -> np.ndarray:
+    """(T, 75, 3) joints → (T − 1, 52) degrees: each humanoid bone's rotation turn between consecutive
+    frames, the larger of its local turn (against its parent) and its global one."""
+    pose = retarget(joints)
+    local = np.degrees(quat_angle(pose.rotations[1:], pose.rotations[:-1]))
+    g = quat_from_matrix(pose.global_matrices())
+    return np.maximum(local, np.degrees(quat_angle(g[1:], g[:-1])))
+
+
 @dataclass
 class BoneLocals:
     """What VMC sends of a pose over T frames (native frame, metres): ``root`` (T, 3) the hips' position

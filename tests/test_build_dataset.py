@@ -114,6 +114,28 @@ def test_motion_invariants_on_every_built_piece(build):
     assert defined["string"] >= 3 and defined["position"] >= 2, defined
 
 
+def test_the_summary_and_motion_pace_measure_the_bone_turns(built_fixture, capsys):
+    """The build's summary counts the frames where a humanoid bone turns by more than 30° (none in the
+    fixture build); motion_pace measures the same over a split, and its --replay poses the takes again with
+    this checkout's violinist from the sources the summary names: the very joints the build wrote."""
+    from offline_train.evaluation import motion_pace
+
+    summary = json.loads((built_fixture / "summary.json").read_text())
+    assert 5.0 < summary["max_bone_turn_deg"] < 30.0 and summary["bone_turn_frames_over_30"] == 0
+    out = {}
+    for mode in ("built", "replay"):
+        path = built_fixture.parent / f"pace-{mode}.json"
+        args = [str(built_fixture), "--split", "train", "--limit", "10", "--out", str(path)]
+        assert motion_pace.main(args + (["--replay"] if mode == "replay" else [])) == 0
+        out[mode] = json.loads(path.read_text())
+    assert "with a bone turning by more than 10°" in capsys.readouterr().out
+    assert out["built"]["frames_over"] > 0  # the fixture's fast notes exceed 10°: the counts say something
+    for key in ("frames", "frames_over", "bones_over"):
+        assert out["built"][key] == out["replay"][key], key
+    assert out["built"]["max_deg"] == pytest.approx(out["replay"]["max_deg"], abs=1e-3)
+    assert motion_pace.main([str(built_fixture), "--split", "nowhere"]) == 2
+
+
 def test_fixture_build_plays_every_annotated_note(built_fixture):
     """Each fixture take holds every note of its file, as annotated, and the reader's repairs."""
     files = _files(built_fixture)

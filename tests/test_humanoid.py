@@ -222,14 +222,20 @@ def test_no_flips_on_the_demo(demo_joints):
 
 @pytest.mark.parametrize("split", ["fixture_split", "ytvf_split"])
 def test_no_flips_over_the_test_split(split, request):
-    """The test split's joints themselves jump where a finger is put down or lifted: a finger bone turns
-    by up to 137° from one frame to the next at 60 fps, and no rotation can turn less than its bone. So:
-    over every pair of frames where no bone's direction turns by more than 15° (more than 95% of them), no
-    bone's rotation, local or global, turns by more than 30° (a flip turns a bone's roll half round while
-    its joints barely move)."""
+    """Over every pair of frames where no bone's direction turns by more than 15° (more than 96% of them), no
+    bone's rotation, local or global, turns by more than 30° (a flip turns a bone's roll half round while its
+    joints barely move). And the test splits' own joints move at a human pace: on the fixture pieces no
+    rotation turns by more than 30° between frames anywhere; over the three real YTVF pieces, fewer than
+    one frame in 10 000 does (2 of 35 831, at most 34.7°: a pinky stretched to its reach, where its middle
+    joint turns fast), where the violinist before this round's finger speed limits jumped by up to 177°."""
+    frames = over = 0
     for joints in request.getfixturevalue(split):
         local, glob, dirs = _jumps(joints)
         calm = dirs.max(1) < 15.0
-        assert calm.mean() > 0.95
+        assert calm.mean() > 0.96
         assert local[calm].max() < 30.0, H.BONE_NAMES[local[calm].max(0).argmax()]
         assert glob[calm].max() < 30.0, H.BONE_NAMES[glob[calm].max(0).argmax()]
+        turn = np.maximum(local, glob).max(1)
+        assert turn.max() < 45.0, H.BONE_NAMES[np.maximum(local, glob).max(0).argmax()]
+        frames, over = frames + len(turn), over + int((turn > 30.0).sum())
+    assert over <= (0 if split == "fixture_split" else frames // 10_000), (over, frames)

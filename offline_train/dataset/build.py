@@ -336,11 +336,16 @@ def notes_table(perf: Performance) -> np.ndarray:
 
 
 def motion_sanity(joints: np.ndarray, fps: int) -> dict[str, float]:
-    """Largest bone-length deviation (m) and joint speed (m/s) of one take."""
+    """Largest bone-length deviation (m), joint speed (m/s) and humanoid bone turn between frames (degrees,
+    :func:`models.humanoid.bone_turns`; the frames where one turns by more than 30°) of one take."""
+    from models.humanoid import bone_turns
+
     bl = S.bone_lengths(joints.astype(np.float64))
     dev = float(np.max(np.abs(bl - bl[:1]))) if len(bl) else 0.0
     speed = float(np.max(np.linalg.norm(np.diff(joints, axis=0), axis=-1)) * fps) if len(joints) > 1 else 0.0
-    return {"bone_dev_m": dev, "max_speed_mps": speed}
+    turn = bone_turns(joints.astype(np.float64)) if len(joints) > 1 else np.zeros((1, 1))
+    return {"bone_dev_m": dev, "max_speed_mps": speed, "max_turn_deg": float(turn.max()),
+            "turn_frames_over": int((turn.max(1) > 30.0).sum())}
 
 
 def build_one(job: Job) -> dict:
@@ -472,6 +477,8 @@ def summarise(rows: list[dict], pieces: list[PieceRef], elapsed: float) -> dict:
         "repaired_rows": sum(r.get("repairs", 0) for r in ok),
         "max_bone_dev_mm": round(1000 * max((r["bone_dev_m"] for r in ok), default=0.0), 4),
         "max_joint_speed_mps": round(max((r["max_speed_mps"] for r in ok), default=0.0), 3),
+        "max_bone_turn_deg": round(max((r["max_turn_deg"] for r in ok), default=0.0), 1),
+        "bone_turn_frames_over_30": sum(r["turn_frames_over"] for r in ok),
         "elapsed_s": round(elapsed, 1),
     }
 
@@ -611,7 +618,8 @@ def print_summary(s: dict, out: Path) -> None:
         print(f"  sul        {s['sul']['takes']} takes ({s['sul']['minutes']} min) fingered sul a lower "
               "string: " + ", ".join(f"{k} {v}" for k, v in sorted(s["sul"]["strings"].items())))
     print(f"  motion: max bone-length deviation {s['max_bone_dev_mm']} mm, "
-          f"max joint speed {s['max_joint_speed_mps']} m/s; rows repaired {s['repaired_rows']}")
+          f"max joint speed {s['max_joint_speed_mps']} m/s, max bone turn {s['max_bone_turn_deg']}° a frame "
+          f"({s['bone_turn_frames_over_30']} frames over 30°); rows repaired {s['repaired_rows']}")
     print(f"  skipped {s['skipped']}" + ("" if not s["skipped"] else ":"))
     for why in s["skipped_why"]:
         print(f"    - {why}")

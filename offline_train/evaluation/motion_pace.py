@@ -1,0 +1,117 @@
+"""How fast the humanoid bones of a split's joints turn from one frame to the next.
+
+    python -m offline_train.evaluation.motion_pace data/full                  # the joints as built
+    python -m offline_train.evaluation.motion_pace data/full --replay         # re-posed by today's violinist
+
+Every take's joints are retargeted and each of the 52 humanoid bones' turn between consecutive frames is
+measured, local (against its parent) and global (:func:`models.humanoid.bone_turns`). Prints, for the split,
+the frames where some bone turns by more than ``--limit`` degrees (30: issue 15's "no flips" rule), the
+largest turn and the bones that turn fastest; ``--out`` writes them as JSON.
+
+``--replay`` poses the takes again with the procedural violinist of this checkout (the same notes,
+performer and seed, read again from the sources the build's ``summary.json`` names), so a change to the
+violinist is measured over a whole split without rendering its audio again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from models import humanoid as H
+
+LIMIT_DEG = 30.0
+
+
+def pace(joints: np.ndarray, limit: float = LIMIT_DEG) -> dict:
+    """One take: its frame pairs, those with a bone turning by more than ``limit``°, the largest turn, and
+    the bones over the limit with their counts."""
+    if len(joints) < 2:
+        return {"frames": 0, "over": 0, "max_deg": 0.0, "bones": {}}
+    turn = H.bone_turns(np.asarray(joints, dtype=np.float64))
+    over = turn > limit
+    bones = {H.BONE_NAMES[b]: int(n) for b, n in enumerate(over.sum(0)) if n}
+    return {"frames": int(len(turn)), "over": int(over.any(1).sum()), "max_deg": float(turn.max()),
+            "bones": bones}
+
+
+def _replayer(data: Path):
+    """A function (npz contents → joints posed by this checkout's violinist), from the build's settings."""
+    from models import labels as L
+    from offline_train.dataset import build as B
+    from offline_train.dataset.performance import interpret
+    from offline_train.dataset.planner import plan
+    from offline_train.dataset.violinist import PERFORMERS, perform
+
+    summary = data / "summary.json"
+    if not summary.is_file():
+        raise SystemExit(f"motion_pace: --replay needs {summary} (the build's settings)")
+    st = json.loads(summary.read_text())["settings"]
+    opt = lambda k: Path(st[k]) if st.get(k) not in (None, "None") else None  # noqa: E731
+    pieces = {p.key: p for p in B.list_pieces(opt("ytvf"), opt("tnua"), int(st["music21"]), int(st["seed"]))}
+
+    def replay(z) -> np.ndarray:
+        ref_piece = pieces[str(z["piece"])]
+        sul = str(z["sul"])
+        sul_code = None if sul == "" else L.CLASSES["string"].index(sul)
+        seed = int(z["seed"])
+        for ref in ref_piece.refs:  # the annotator whose notes the take plays
+            perf = interpret(plan(B.read_piece(ref_piece.source, ref), seed=seed, sul=sul_code), seed=seed)
+            if np.array_equal(B.notes_table(perf), z["notes"]):
+                break
+        else:
+            raise SystemExit(f"motion_pace: no source of {z['piece']} plays the take's notes")
+        return perform(perf, PERFORMERS[str(z["performer"])], n_frames=len(z["joints"]), fps=int(z["fps"]),
+                       seed=seed).joints
+
+    return replay
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m offline_train.evaluation.motion_pace",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("data", type=Path, help="a built dataset folder (or a folder of its npz files)")
+    ap.add_argument("--split", default="test", help="the split's subfolder (default test; '' for the folder)")
+    ap.add_argument("--replay", action="store_true", help="pose the takes with this checkout's violinist")
+    ap.add_argument("--limit", type=float, default=LIMIT_DEG, help="degrees a frame (default 30)")
+    ap.add_argument("--out", type=Path, help="write the figures as JSON")
+    a = ap.parse_args(argv)
+    folder = a.data / a.split if a.split else a.data
+    files = sorted(folder.glob("*.npz"))
+    if not files:
+        print(f"motion_pace: no .npz files in {folder}", file=sys.stderr)
+        return 2
+    replay = _replayer(a.data) if a.replay else None
+    from tqdm import tqdm
+
+    takes = {}
+    for f in tqdm(files, unit="take", file=sys.stderr, dynamic_ncols=True):
+        with np.load(f) as z:
+            joints = replay(z) if replay else z["joints"]
+            takes[f.name] = pace(joints, a.limit)
+    frames = sum(t["frames"] for t in takes.values())
+    over = sum(t["over"] for t in takes.values())
+    bones: Counter = Counter()
+    for t in takes.values():
+        bones.update(t["bones"])
+    worst = max(takes, key=lambda k: takes[k]["max_deg"])
+    result = {"folder": str(folder), "replayed": a.replay, "limit_deg": a.limit, "takes": len(takes),
+              "frames": frames, "frames_over": over, "max_deg": takes[worst]["max_deg"], "worst_take": worst,
+              "bones_over": dict(bones.most_common()), "per_take": takes}
+    print(f"{folder} ({'re-posed by this violinist' if a.replay else 'as built'}): {len(takes)} takes, "
+          f"{frames} frame pairs; {over} ({100 * over / max(frames, 1):.3f} %) with a bone turning by more "
+          f"than {a.limit:g}°; the largest turn {result['max_deg']:.1f}° ({worst})")
+    if bones:
+        print("  bones over the limit (frames): " + ", ".join(f"{b} {n}" for b, n in bones.most_common(8)))
+    if a.out:
+        a.out.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
