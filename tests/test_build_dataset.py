@@ -117,7 +117,8 @@ def test_motion_invariants_on_every_built_piece(build):
 def test_the_summary_and_motion_pace_measure_the_bone_turns(built_fixture, capsys):
     """The build's summary counts the frames where a humanoid bone turns by more than 30° (none in the
     fixture build); motion_pace measures the same over a split, and its --replay poses the takes again with
-    this checkout's violinist from the sources the summary names: the very joints the build wrote."""
+    this checkout's violinist from the sources the summary names: the very joints the build wrote. The
+    pressed fingertips land on their stops within 3 frames of the note's start (p99)."""
     from offline_train.evaluation import motion_pace
 
     summary = json.loads((built_fixture / "summary.json").read_text())
@@ -130,7 +131,8 @@ def test_the_summary_and_motion_pace_measure_the_bone_turns(built_fixture, capsy
         out[mode] = json.loads(path.read_text())
     assert "with a bone turning by more than 10°" in capsys.readouterr().out
     assert out["built"]["frames_over"] > 0  # the fixture's fast notes exceed 10°: the counts say something
-    for key in ("frames", "frames_over", "bones_over"):
+    assert out["built"]["landing_notes"] >= 10 and out["built"]["landing_p99_frames"] <= 3  # fingers land
+    for key in ("frames", "frames_over", "bones_over", "landing_notes", "landing_p99_frames"):
         assert out["built"][key] == out["replay"][key], key
     assert out["built"]["max_deg"] == pytest.approx(out["replay"]["max_deg"], abs=1e-3)
     assert motion_pace.main([str(built_fixture), "--split", "nowhere"]) == 2

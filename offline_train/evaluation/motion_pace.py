@@ -6,7 +6,9 @@
 Every take's joints are retargeted and each of the 52 humanoid bones' turn between consecutive frames is
 measured, local (against its parent) and global (:func:`models.humanoid.bone_turns`). Prints, for the split,
 the frames where some bone turns by more than ``--limit`` degrees (30: issue 15's "no flips" rule), the
-largest turn and the bones that turn fastest; ``--out`` writes them as JSON.
+largest turn and the bones that turn fastest, and what bounding the violinist's speeds costs: how many frames
+after a stopped note starts its pressed fingertip lands (within ``LAND_M`` of its stop); ``--out`` writes
+them as JSON. Run it from the repository root (the build's settings name the sources relative to it).
 
 ``--replay`` poses the takes again with the procedural violinist of this checkout (the same notes,
 performer and seed, read again from the sources the build's ``summary.json`` names), so a change to the
@@ -26,6 +28,7 @@ import numpy as np
 from models import humanoid as H
 
 LIMIT_DEG = 30.0
+LAND_M = 0.006  # the fingertip joint lies 4 mm above the string when it presses (the pad between)
 
 
 def pace(joints: np.ndarray, limit: float = LIMIT_DEG) -> dict:
@@ -38,6 +41,32 @@ def pace(joints: np.ndarray, limit: float = LIMIT_DEG) -> dict:
     bones = {H.BONE_NAMES[b]: int(n) for b, n in enumerate(over.sum(0)) if n}
     return {"frames": int(len(turn)), "over": int(over.any(1).sum()), "max_deg": float(turn.max()),
             "bones": bones}
+
+
+def landing_frames(z, joints: np.ndarray) -> np.ndarray:
+    """(N,) for each stopped single note of a built take (npz contents) lasting 6 frames or more: the frames
+    from its start until the pressed fingertip is within LAND_M of the note's stop (6+ when it never is)."""
+    from models import labels as L
+    from models import skeleton as S
+    from offline_train.dataset.violinist import instrument as V
+
+    cols = [str(c) for c in z["note_columns"]]
+    notes = z["notes"]
+    col = {c: notes[:, cols.index(c)] for c in ("start_s", "end_s", "pitch", "string", "finger", "chord")}
+    fps = int(z["fps"])
+    out = []
+    for i in np.flatnonzero((col["finger"] > 0) & (col["chord"] == 0)):
+        a, b = int(col["start_s"][i] * fps), min(int(col["end_s"][i] * fps), len(joints))
+        if b - a < 6:
+            continue
+        s = int(col["string"][i])
+        stop = V.string_point_world(z["violin"][a:b].astype(np.float64), np.full(b - a, s),
+                                    np.full(b - a, col["pitch"][i] - L.OPEN_STRING_MIDI[s]))
+        tip = joints[a:b, S.INDEX[("l_index_tip", "l_middle_tip", "l_ring_tip", "l_pinky_tip")[
+            int(col["finger"][i]) - 1]]]
+        near = np.flatnonzero(np.linalg.norm(tip - stop, axis=-1) < LAND_M)
+        out.append(int(near[0]) if len(near) else b - a)
+    return np.array(out, dtype=np.int64)
 
 
 def _replayer(data: Path):
@@ -94,20 +123,30 @@ def main(argv=None) -> int:
         with np.load(f) as z:
             joints = replay(z) if replay else z["joints"]
             takes[f.name] = pace(joints, a.limit)
+            if "notes" in z and "violin" in z:
+                takes[f.name]["landing"] = landing_frames(z, joints).tolist()
     frames = sum(t["frames"] for t in takes.values())
     over = sum(t["over"] for t in takes.values())
     bones: Counter = Counter()
     for t in takes.values():
         bones.update(t["bones"])
     worst = max(takes, key=lambda k: takes[k]["max_deg"])
+    land = np.array([x for t in takes.values() for x in t.get("landing", [])], dtype=np.int64)
     result = {"folder": str(folder), "replayed": a.replay, "limit_deg": a.limit, "takes": len(takes),
               "frames": frames, "frames_over": over, "max_deg": takes[worst]["max_deg"], "worst_take": worst,
-              "bones_over": dict(bones.most_common()), "per_take": takes}
+              "bones_over": dict(bones.most_common()), "landing_notes": int(len(land)),
+              "landing_p99_frames": float(np.percentile(land, 99)) if len(land) else None,
+              "landing_later_than_2_frames": float((land > 2).mean()) if len(land) else None,
+              "per_take": takes}
     print(f"{folder} ({'re-posed by this violinist' if a.replay else 'as built'}): {len(takes)} takes, "
           f"{frames} frame pairs; {over} ({100 * over / max(frames, 1):.3f} %) with a bone turning by more "
           f"than {a.limit:g}°; the largest turn {result['max_deg']:.1f}° ({worst})")
     if bones:
         print("  bones over the limit (frames): " + ", ".join(f"{b} {n}" for b, n in bones.most_common(8)))
+    if len(land):
+        print(f"  pressed fingertips land on their stop (within {LAND_M * 1000:g} mm), {len(land)} notes: "
+              f"p99 {result['landing_p99_frames']:g} frames after the note starts, "
+              f"{100 * result['landing_later_than_2_frames']:.2f} % later than 2 frames")
     if a.out:
         a.out.write_text(json.dumps(result, indent=1))
     return 0
