@@ -110,7 +110,7 @@ def pose_hand(
         if finger == "thumb":
             thumb_pole = poles[finger]
             if thumb_pole is None:
-                raise ValueError("the thumb needs a pole (flexion_pole is for the four fingers)")
+                raise K.KinematicsError("the thumb needs a pole (flexion_pole is for the four fingers)")
             ip, tip = K.two_bone_ik(mcp, targets[finger], ph[0], ph[1], thumb_pole, SOFT_REACH)
             out[f"{side}_thumb_{names[0]}"], out[f"{side}_thumb_{names[1]}"] = ip, tip
         else:

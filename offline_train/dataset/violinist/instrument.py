@@ -104,7 +104,8 @@ def position_index_semitones(position: np.ndarray | int) -> np.ndarray:
     return POSITION_INDEX_ST[p]
 
 
-def _spacing(x: np.ndarray) -> np.ndarray:
+def string_spacing(x: np.ndarray) -> np.ndarray:
+    """Distance (m) between adjacent strings at x (m from the nut)."""
     f = np.clip(x / STRING_LENGTH, 0.0, 1.0)
     return STRING_SPACING_NUT + (STRING_SPACING_BRIDGE - STRING_SPACING_NUT) * f
 
@@ -160,7 +161,7 @@ def string_local(sigma: np.ndarray | float, x: np.ndarray | float, lift: np.ndar
     sg, xx, lf = np.broadcast_arrays(np.asarray(sigma, dtype=np.float64), np.asarray(x, dtype=np.float64),
                                      np.asarray(lift, dtype=np.float64))
     th = string_angle(sg)
-    radius = _spacing(xx) / BOW_PLANE_STEP_RAD
+    radius = string_spacing(xx) / BOW_PLANE_STEP_RAD
     h_top = _string_height(xx)
     r = radius + lf
     out = np.empty(sg.shape + (3,))

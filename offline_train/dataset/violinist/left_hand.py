@@ -19,6 +19,7 @@ positions.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
@@ -65,6 +66,10 @@ THUMB_SPEED_MPS = 1.2  # the thumb along its path beside and under the neck
 # rise over the bout (44 mm) go at most this share of their way a second: a fast shift through them no
 # longer turns the hand by 20° or lifts the knuckles by 1 cm in one frame
 HAND_TURN_RATE = 12.0
+# metres per unit of the fingertip's string coordinates (string level, distance from the nut, lift) for its
+# speed limit: a string level counts as the strings' spacing where the hand mostly plays (a constant, so
+# that a shift alone does not move a finger's string level)
+_STRING_METRIC = np.array([0.0065, 1.0, 1.0])
 # vibrato: the audio renderer's fades (offline_train.dataset.render), so the fingertip follows the
 # sounding pitch
 
@@ -303,7 +308,8 @@ def thumb_local(x_hand: np.ndarray) -> np.ndarray:
     return low + w * (high - low)
 
 
-def path_follow(x: np.ndarray, t: np.ndarray, path, speed: float) -> np.ndarray:
+def path_follow(x: np.ndarray, t: np.ndarray, path: Callable[[np.ndarray], np.ndarray], speed: float
+                ) -> np.ndarray:
     """(T,) a place that follows ``x`` (T,) causally along the curve ``path(x)`` (x (N,) → (N, 3) m) at most
     ``speed`` m/s along the curve, at the frame times ``t``: equal to ``x`` wherever it can keep up."""
     grid = np.linspace(min(float(x.min()), 0.0) - 0.01, float(x.max()) + 0.01, 2048)
@@ -384,9 +390,8 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
         rel = np.stack([w * plan.loc_sigma[:, f - 1] + (1.0 - w) * plan.hand_sigma,
                         w * x_press + (1.0 - w) * x_idle - x_hand,
                         w * PAD_LIFT + (1.0 - w) * HOVER_LIFT], axis=-1)
-        metric = np.stack([V._spacing(np.clip(x_hand, 0.0, V.STRING_LENGTH)), np.ones(len(w)),
-                           np.ones(len(w))], axis=-1)
-        lim = slew_limit(rel * metric, np.diff(plan.t, prepend=plan.t[0]) * FINGER_SPEED_MPS) / metric
+        lim = slew_limit(rel * _STRING_METRIC, np.diff(plan.t, prepend=plan.t[0]) * FINGER_SPEED_MPS)
+        lim /= _STRING_METRIC
         targets[name] = vio.string_point(lim[:, 0], x_hand + lim[:, 1], lim[:, 2])
         poles[name] = None  # the anatomical flexion plane (hands.flexion_pole)
     # the thumb keeps to its path along the neck (thumb_local), at most THUMB_SPEED_MPS along it
