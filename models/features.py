@@ -202,7 +202,7 @@ def _kernel(windows: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
     return out
 
 
-_FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+FLOAT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # the dtypes the compiled kernels take as is
 
 
 @numba.njit([numba.boolean(numba.types.Array(t, 1, "A", readonly=True))
@@ -218,7 +218,7 @@ def all_finite(a: np.ndarray) -> bool:
     """No NaN or inf in ``a``. A float vector (an audio chunk) is one compiled pass (numpy's ``sum`` costs
     ~7 µs a call on a chunk); anything else one sum in the common case (a NaN or inf makes it
     non-finite), the exact element check only when the sum is not finite (it may also have overflowed)."""
-    if a.ndim == 1 and a.dtype in _FLOAT_DTYPES:
+    if a.ndim == 1 and a.dtype in FLOAT_DTYPES:
         return _finite_nb(a)
     return math.isfinite(a.sum()) or bool(np.isfinite(a).all())
 

@@ -501,6 +501,9 @@ def retarget(joints: np.ndarray) -> Pose:
     return Pose(root=p[:, 0].copy(), rotations=continuous(q), offsets=offsets)
 
 
+TURN_LIMIT_DEG = 30.0  # issue 15's "no flips": no bone turns by more than this between frames
+
+
 def bone_turns(joints: np.ndarray) -> np.ndarray:
     """(T, 75, 3) joints → (T − 1, 52) degrees: each humanoid bone's rotation turn between consecutive
     frames, the larger of its local turn (against its parent) and its global one."""

@@ -318,12 +318,8 @@ def test_no_bone_turns_by_more_than_30_degrees_in_a_frame(motions):
     from models import humanoid as H
 
     for name, m in motions.items():
-        pose = H.retarget(m.joints.astype(np.float64))
-        local = np.degrees(H.quat_angle(pose.rotations[1:], pose.rotations[:-1]))
-        g = H.quat_from_matrix(pose.global_matrices())
-        glob = np.degrees(H.quat_angle(g[1:], g[:-1]))
-        assert local.max() < 30.0, (name, H.BONE_NAMES[local.max(0).argmax()], local.max())
-        assert glob.max() < 30.0, (name, H.BONE_NAMES[glob.max(0).argmax()], glob.max())
+        turn = H.bone_turns(m.joints.astype(np.float64))  # the larger of the local and the global turn
+        assert turn.max() < 30.0, (name, H.BONE_NAMES[turn.max(0).argmax()], turn.max())
 
 
 def test_bow_direction_follows_the_label(motions, labels):

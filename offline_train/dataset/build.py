@@ -337,21 +337,31 @@ def notes_table(perf: Performance) -> np.ndarray:
 
 def motion_sanity(joints: np.ndarray, fps: int) -> dict[str, float]:
     """Largest bone-length deviation (m), joint speed (m/s) and humanoid bone turn between frames (degrees,
-    :func:`models.humanoid.bone_turns`; the frames where one turns by more than 30°) of one take."""
-    from models.humanoid import bone_turns
+    :func:`models.humanoid.bone_turns`; the frames where one turns by more than its limit) of one take."""
+    from models.humanoid import TURN_LIMIT_DEG, bone_turns
 
-    bl = S.bone_lengths(joints.astype(np.float64))
+    j64 = joints.astype(np.float64)
+    bl = S.bone_lengths(j64)
     dev = float(np.max(np.abs(bl - bl[:1]))) if len(bl) else 0.0
     speed = float(np.max(np.linalg.norm(np.diff(joints, axis=0), axis=-1)) * fps) if len(joints) > 1 else 0.0
-    turn = bone_turns(joints.astype(np.float64)) if len(joints) > 1 else np.zeros((1, 1))
+    turn = bone_turns(j64) if len(joints) > 1 else np.zeros((1, 1))
     return {"bone_dev_m": dev, "max_speed_mps": speed, "max_turn_deg": float(turn.max()),
-            "turn_frames_over": int((turn.max(1) > 30.0).sum())}
+            "turn_frames_over": int((turn.max(1) > TURN_LIMIT_DEG).sum())}
+
+
+def plan_take(source: str, ref: str, seed: int, sul: int | None):
+    """One take's piece read from its source and fingered and bowed by the planner (``sul``: a string to
+    finger it on, or None), and its Performance interpreted with the take's seed: ``(piece, perf)``."""
+    from .performance import interpret
+    from .planner import plan
+
+    piece = plan(read_piece(source, ref), seed=seed, sul=sul)
+    return piece, interpret(piece, seed=seed)
 
 
 def build_one(job: Job) -> dict:
     """Make and write one performance; returns a summary row (status 'ok' or 'skipped')."""
-    from .performance import frame_labels, interpret
-    from .planner import plan
+    from .performance import frame_labels
     from .render import SAMPLER_PREFIX, RenderError, render
     from .render.augment import AugmentError, augment, load_room_library
     from .render.sampler import load_library
@@ -364,8 +374,7 @@ def build_one(job: Job) -> dict:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            piece = plan(read_piece(job.piece.source, job.ref), seed=job.seed, sul=job.sul)
-            perf = interpret(piece, seed=job.seed)
+            piece, perf = plan_take(job.piece.source, job.ref, job.seed, job.sul)
         library = None
         if job.sound.startswith(SAMPLER_PREFIX):
             library = load_library(str(settings.notes_dir), settings.sampler_held_out, settings.sampler_notes)

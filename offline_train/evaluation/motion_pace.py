@@ -27,7 +27,7 @@ import numpy as np
 
 from models import humanoid as H
 
-LIMIT_DEG = 30.0
+LIMIT_DEG = H.TURN_LIMIT_DEG
 LAND_M = 0.006  # the fingertip joint lies 4 mm above the string when it presses (the pad between)
 
 
@@ -73,8 +73,6 @@ def _replayer(data: Path):
     """A function (npz contents → joints posed by this checkout's violinist), from the build's settings."""
     from models import labels as L
     from offline_train.dataset import build as B
-    from offline_train.dataset.performance import interpret
-    from offline_train.dataset.planner import plan
     from offline_train.dataset.violinist import PERFORMERS, perform
 
     summary = data / "summary.json"
@@ -90,7 +88,7 @@ def _replayer(data: Path):
         sul_code = None if sul == "" else L.CLASSES["string"].index(sul)
         seed = int(z["seed"])
         for ref in ref_piece.refs:  # the annotator whose notes the take plays
-            perf = interpret(plan(B.read_piece(ref_piece.source, ref), seed=seed, sul=sul_code), seed=seed)
+            perf = B.plan_take(ref_piece.source, ref, seed, sul_code)[1]
             if np.array_equal(B.notes_table(perf), z["notes"]):
                 break
         else:

@@ -18,6 +18,7 @@ import numba
 import numpy as np
 
 from models import instrument as INS
+from models.features import FLOAT_DTYPES
 from models.labels import CLASSES, HEADS, N_CLASSES, NONE
 from models.skeleton import COORD_PRESETS, N_JOINTS, NAMES, axis_map, convert_coords
 
@@ -46,7 +47,6 @@ ADDR_VMC_TIME = "/VMC/Ext/T"
 VMC_TRACKERS = ("violin", "bow")  # the props' tracker names, in the order sent
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
-_JOINT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))  # the compiled frame encoder takes these as is
 _BUNDLE_HEAD = b"#bundle\0"
 _BOW, _STRING = HEADS.index("bow"), HEADS.index("string")
 _N_CODES = tuple(N_CLASSES[h] for h in HEADS)
@@ -296,7 +296,7 @@ class FrameEncoder:
         The ``frame`` profile's datagrams, the props (:func:`models.instrument.props`) included, are one
         compiled pass (:func:`_frame_profile_nb`), about 4 µs a frame."""
         if self.profile == "frame":
-            j = joints if joints.dtype in _JOINT_DTYPES and joints.flags.c_contiguous \
+            j = joints if joints.dtype in FLOAT_DTYPES and joints.flags.c_contiguous \
                 else np.ascontiguousarray(joints, np.float64)
             if not 0 <= frame <= _INT32_MAX:
                 raise OscError(f"expected a frame number in 0..{_INT32_MAX}, got {frame}")

@@ -290,10 +290,16 @@ def slew_limit(x: np.ndarray, step: np.ndarray) -> np.ndarray:
     return _slew_nb(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(step, dtype=np.float64))
 
 
+def turn_weight(x_hand: np.ndarray) -> np.ndarray:
+    """(T,) how far the hand has turned over the violin's shoulder at hand place x (T,) m from the nut: 0 in
+    the low positions, 1 in the high ones."""
+    return min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))
+
+
 def thumb_local(x_hand: np.ndarray) -> np.ndarray:
     """(T, 3) the thumb's target in violin-local coordinates for the hand place x (T,) m from the nut: the
     thumb slides down the neck's side first, then in under it, so its path stays off the neck."""
-    hp = min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))  # as hand_frame_local's
+    hp = turn_weight(x_hand)
     x_t = np.clip(x_hand, 0.0, V.STRING_LENGTH)
     low = np.stack([
         -V.neck_half_width(x_t) - THUMB_PAD,
@@ -308,16 +314,15 @@ def thumb_local(x_hand: np.ndarray) -> np.ndarray:
     return low + w * (high - low)
 
 
-def path_follow(x: np.ndarray, t: np.ndarray, path: Callable[[np.ndarray], np.ndarray], speed: float
+def path_follow(x: np.ndarray, dt: np.ndarray, path: Callable[[np.ndarray], np.ndarray], speed: float
                 ) -> np.ndarray:
     """(T,) a place that follows ``x`` (T,) causally along the curve ``path(x)`` (x (N,) → (N, 3) m) at most
-    ``speed`` m/s along the curve, at the frame times ``t``: equal to ``x`` wherever it can keep up."""
+    ``speed`` m/s along the curve, ``dt`` (T,) s into each frame: equal to ``x`` wherever it can keep up."""
     grid = np.linspace(min(float(x.min()), 0.0) - 0.01, float(x.max()) + 0.01, 2048)
     pts = path(grid)
     slope = np.linalg.norm(np.diff(pts, axis=0), axis=-1) / np.diff(grid)  # m of path per m of x
     slope = np.maximum(np.concatenate([slope, slope[-1:]]), 1e-3)
-    return _follow_nb(np.ascontiguousarray(x, dtype=np.float64), speed * np.diff(t, prepend=t[0]), grid,
-                      slope)
+    return _follow_nb(np.ascontiguousarray(x, dtype=np.float64), speed * dt, grid, slope)
 
 
 _VEC = numba.float64[:]
@@ -332,17 +337,17 @@ def _follow_nb(x, way, grid, slope):  # pragma: no cover - compiled
     return y
 
 
-def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray, t: np.ndarray | None = None
+def hand_frame_local(x_hand: np.ndarray, sigma: np.ndarray, dt: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left-hand frame in violin-local coordinates for hand place x (T,) m from the nut and string level (T,).
 
-    With the frame times ``t`` (T,) s, the hand's turn and rise into the high positions follow at most
-    HAND_TURN_RATE. Returns (index knuckle (T, 3) m, hand frame (T, 3, 3), high-position weight (T,)).
+    With the time into each frame ``dt`` (T,) s, the hand's turn and rise into the high positions follow at
+    most HAND_TURN_RATE. Returns (index knuckle (T, 3) m, hand frame (T, 3, 3), high-position weight (T,)).
     """
-    hp = min_jerk((x_hand - TURN_START_X) / (TURN_END_X - TURN_START_X))
+    hp = turn_weight(x_hand)
     rise = min_jerk((x_hand - RISE_START_X) / (RISE_END_X - RISE_START_X))
-    if t is not None:
-        step = np.diff(t, prepend=t[0]) * HAND_TURN_RATE
+    if dt is not None:
+        step = dt * HAND_TURN_RATE
         hp, rise = slew_limit(hp[:, None], step)[:, 0], slew_limit(rise[:, None], step)[:, 0]
     f = (1.0 - hp)[:, None] * K.normalize(HAND_F_LOW) + hp[:, None] * K.normalize(HAND_F_HIGH)
     r = (1.0 - hp)[:, None] * K.normalize(HAND_R_LOW) + hp[:, None] * K.normalize(HAND_R_HIGH)
@@ -372,7 +377,8 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
     # the fingertip rolls through exactly the pitch's distance; the hand swings round it by the style's width
     hand_vib = st.vibrato_width * plan.vib_m
     x_hand = V.stop_distance(plan.hand_st) + hand_vib
-    knuckle_l, R_l, hp = hand_frame_local(x_hand, plan.hand_sigma, plan.t)
+    dt = np.diff(plan.t, prepend=plan.t[0])  # s into each frame, for the speed limits
+    knuckle_l, R_l, hp = hand_frame_local(x_hand, plan.hand_sigma, dt)
     R_world = vio.R @ R_l
     knuckle = vio.point(knuckle_l)
     wrist = knuckle - K.apply(R_world, hands.knuckle_local("index", hl))
@@ -390,12 +396,12 @@ def pose_left(plan: LeftPlan, body: BodyPose, performer: Performer) -> dict[str,
         rel = np.stack([w * plan.loc_sigma[:, f - 1] + (1.0 - w) * plan.hand_sigma,
                         w * x_press + (1.0 - w) * x_idle - x_hand,
                         w * PAD_LIFT + (1.0 - w) * HOVER_LIFT], axis=-1)
-        lim = slew_limit(rel * _STRING_METRIC, np.diff(plan.t, prepend=plan.t[0]) * FINGER_SPEED_MPS)
+        lim = slew_limit(rel * _STRING_METRIC, dt * FINGER_SPEED_MPS)
         lim /= _STRING_METRIC
         targets[name] = vio.string_point(lim[:, 0], x_hand + lim[:, 1], lim[:, 2])
         poles[name] = None  # the anatomical flexion plane (hands.flexion_pole)
     # the thumb keeps to its path along the neck (thumb_local), at most THUMB_SPEED_MPS along it
-    targets["thumb"] = vio.point(thumb_local(path_follow(x_hand, plan.t, thumb_local, THUMB_SPEED_MPS)))
+    targets["thumb"] = vio.point(thumb_local(path_follow(x_hand, dt, thumb_local, THUMB_SPEED_MPS)))
     poles["thumb"] = K.apply(R_world, THUMB_POLE)
     J = hands.pose_hand("l", wrist, R_world, hl, targets, poles, DIP_FLEX)
 
